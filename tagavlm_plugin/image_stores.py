@@ -1,0 +1,398 @@
+"""Image stores: one interface over the places VLN code keeps its pictures.
+
+The agent needs two kinds of image per node (DESIGN.md §2, "Node images"): a *panorama* of a
+visited or current viewpoint, and the *discrete view* (one of 36) in which a candidate was seen from
+an adjacent visited node. Harnesses keep them in different layouts:
+
+* the TagaVLM authors' HDF5 file, one ``uint8`` array ``(36, H, W, 3)`` per key ``"{scan}_{vp}"``,
+  stored in OpenCV BGR order (:class:`HDF5ViewStore`);
+* MapGPT's folder of discrete views ``{root}/{scan}/{vp}/{view_index}.jpg`` (:class:`ViewFolderStore`);
+* the Matterport skybox strips ``{root}/{scan}/matterport_skybox_images/{vp}_skybox_small.jpg``
+  (:class:`SkyboxPanoramaStore`);
+* nothing at all for panoramas, in which case one is stitched from the 12 horizon views
+  (:class:`StitchedPanoramaStore`).
+
+Every store returns RGB ``PIL.Image.Image`` objects; a missing image raises ``FileNotFoundError``
+naming the file (and, for HDF5, the key), because a silently black picture would train or evaluate
+a model on nothing.
+
+    store = open_image_store(ImageStoreConfig(kind="views", path="/data/mapgpt_views"))
+    pano = store.panorama("17DRP5sb8fy", "10c252c90fa24ef3b698c6f54d984c5c")
+"""
+from __future__ import annotations
+
+import abc
+import os
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal, Sequence
+
+import numpy as np
+from PIL import Image
+
+from .constants import HORIZON_ROW, NUM_VIEWS, VIEWS_PER_ROW
+
+ChannelOrder = Literal["rgb", "bgr-as-stored"]
+"""``rgb``: convert the HDF5's BGR arrays to RGB (correct colours). ``bgr-as-stored``: hand the
+arrays over unchanged, because the authors' checkpoint was trained on BGR pixels read as RGB."""
+
+HDF5_SUFFIXES = (".h5", ".hdf5")
+"""File suffixes that :func:`open_image_store` treats as an HDF5 view file."""
+
+SKYBOX_SUBDIR = "matterport_skybox_images"
+"""Matterport's per-scan folder of skybox images."""
+
+SKYBOX_SUFFIX = "_skybox_small.jpg"
+"""File name suffix of the small skybox strip (``{vp}_skybox_small.jpg``)."""
+
+
+def _check_view_index(view_index: int) -> int:
+    if isinstance(view_index, bool) or not isinstance(view_index, (int, np.integer)):
+        raise TypeError(f"view_index must be an integer in [0, {NUM_VIEWS}), got {view_index!r}")
+    if not 0 <= int(view_index) < NUM_VIEWS:
+        raise ValueError(f"view_index must be in [0, {NUM_VIEWS}), got {view_index}")
+    return int(view_index)
+
+
+def _open_rgb(path: Path) -> Image.Image:
+    """Load an image file fully (so no file handle stays open) as RGB."""
+    if not path.is_file():
+        raise FileNotFoundError(f"image file not found: {path}")
+    with Image.open(path) as img:
+        return img.convert("RGB")
+
+
+class ImageStore(abc.ABC):
+    """Panoramas and discrete views of the viewpoints of a set of scans, as RGB PIL images."""
+
+    @abc.abstractmethod
+    def panorama(self, scan: str, viewpoint: str) -> Image.Image:
+        """The panorama of ``viewpoint`` (what a visited or current node shows)."""
+
+    @abc.abstractmethod
+    def view(self, scan: str, viewpoint: str, view_index: int) -> Image.Image:
+        """Discrete view ``view_index`` (``12·row + col``, see DESIGN.md §3) from ``viewpoint``."""
+
+    def close(self) -> None:
+        """Release open files (no-op for folder stores)."""
+
+    def __enter__(self) -> "ImageStore":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def stitch_horizon_panorama(views: ImageStore, scan: str, viewpoint: str) -> Image.Image:
+    """A panorama made of the 12 horizon views (row ``HORIZON_ROW``), headings 0°..330° left to right.
+
+    Used when a dataset ships discrete views but no panorama file: heading increases clockwise,
+    so concatenating the views in heading order gives a left-to-right 360° strip like a skybox.
+    """
+    first = HORIZON_ROW * VIEWS_PER_ROW
+    images = [views.view(scan, viewpoint, first + col) for col in range(VIEWS_PER_ROW)]
+    return compose_side_by_side(images)
+
+
+class _ViewOnlyStore(ImageStore):
+    """A store that holds discrete views only; its panoramas are stitched from the horizon row."""
+
+    def panorama(self, scan: str, viewpoint: str) -> Image.Image:
+        return stitch_horizon_panorama(self, scan, viewpoint)
+
+
+class HDF5ViewStore(_ViewOnlyStore):
+    """The authors' HDF5 of 36 MatterSim views per ``"{scan}_{vp}"`` (``uint8 (36, H, W, 3)``, BGR).
+
+    The file is opened on first use (``h5py`` is imported lazily, it is an optional dependency),
+    and reopened after a ``fork``/pickling, since an h5py handle must not cross processes.
+    """
+
+    def __init__(self, path: str | os.PathLike, channel_order: ChannelOrder = "rgb") -> None:
+        if channel_order not in ("rgb", "bgr-as-stored"):
+            raise ValueError(f"channel_order must be 'rgb' or 'bgr-as-stored', got {channel_order!r}")
+        self.path = Path(path)
+        self.channel_order: ChannelOrder = channel_order
+        self._file: Any = None
+        self._pid: int | None = None
+        self._lock = threading.Lock()
+        if not self.path.is_file():
+            raise FileNotFoundError(f"HDF5 view file not found: {self.path}")
+
+    def _handle(self) -> Any:
+        if self._file is None or self._pid != os.getpid():
+            try:
+                import h5py
+            except ImportError as exc:  # pragma: no cover - depends on the environment
+                raise ImportError("HDF5ViewStore needs h5py: pip install 'tagavlm-plugin[hdf5]'") from exc
+            self._file = h5py.File(self.path, "r")
+            self._pid = os.getpid()
+        return self._file
+
+    def view_array(self, scan: str, viewpoint: str, view_index: int) -> np.ndarray:
+        """The raw ``(H, W, 3)`` uint8 array of one view in the configured channel order."""
+        index = _check_view_index(view_index)
+        key = f"{scan}_{viewpoint}"
+        with self._lock:
+            handle = self._handle()
+            if key not in handle:
+                raise FileNotFoundError(f"HDF5 key {key!r} not found in {self.path}")
+            dataset = handle[key]
+            if dataset.ndim != 4 or dataset.shape[0] != NUM_VIEWS or dataset.shape[-1] != 3:
+                raise ValueError(
+                    f"HDF5 key {key!r} in {self.path} has shape {dataset.shape}; expected ({NUM_VIEWS}, H, W, 3)"
+                )
+            array = np.asarray(dataset[index], dtype=np.uint8)  # (H, W, 3)
+        if self.channel_order == "rgb":
+            array = array[..., ::-1]  # BGR -> RGB
+        return np.ascontiguousarray(array)
+
+    def view(self, scan: str, viewpoint: str, view_index: int) -> Image.Image:
+        return Image.fromarray(self.view_array(scan, viewpoint, view_index), mode="RGB")
+
+    def close(self) -> None:
+        with self._lock:
+            if self._file is not None and self._pid == os.getpid():
+                self._file.close()
+            self._file = None
+            self._pid = None
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_file"], state["_pid"], state["_lock"] = None, None, None
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._lock = threading.Lock()
+
+
+class ViewFolderStore(_ViewOnlyStore):
+    """MapGPT's discrete views: ``{root}/{scan}/{vp}/{view_index}.{ext}``."""
+
+    def __init__(self, root: str | os.PathLike, ext: str = "jpg") -> None:
+        self.root = Path(root)
+        self.ext = ext.lstrip(".")
+        if not self.ext:
+            raise ValueError("ext must name a file extension such as 'jpg'")
+        if not self.root.is_dir():
+            raise FileNotFoundError(f"view folder not found: {self.root}")
+
+    def view_path(self, scan: str, viewpoint: str, view_index: int) -> Path:
+        return self.root / scan / viewpoint / f"{_check_view_index(view_index)}.{self.ext}"
+
+    def view(self, scan: str, viewpoint: str, view_index: int) -> Image.Image:
+        return _open_rgb(self.view_path(scan, viewpoint, view_index))
+
+
+class SkyboxPanoramaStore(ImageStore):
+    """Skybox strips ``{root}/{scan}/matterport_skybox_images/{vp}_skybox_small.jpg`` as panoramas.
+
+    Discrete views are not part of the skybox layout; they are delegated to ``views``.
+    """
+
+    def __init__(self, root: str | os.PathLike, views: ImageStore | None = None) -> None:
+        self.root = Path(root)
+        self.views = views
+        if not self.root.is_dir():
+            raise FileNotFoundError(f"skybox folder not found: {self.root}")
+
+    def panorama_path(self, scan: str, viewpoint: str) -> Path:
+        return self.root / scan / SKYBOX_SUBDIR / f"{viewpoint}{SKYBOX_SUFFIX}"
+
+    def panorama(self, scan: str, viewpoint: str) -> Image.Image:
+        return _open_rgb(self.panorama_path(scan, viewpoint))
+
+    def view(self, scan: str, viewpoint: str, view_index: int) -> Image.Image:
+        if self.views is None:
+            raise LookupError(
+                f"SkyboxPanoramaStore({self.root}) has no discrete views: pass views=HDF5ViewStore(...) "
+                "or ViewFolderStore(...) (config: views_path)"
+            )
+        return self.views.view(scan, viewpoint, view_index)
+
+    def close(self) -> None:
+        if self.views is not None:
+            self.views.close()
+
+
+class StitchedPanoramaStore(ImageStore):
+    """Wraps any store; panoramas are always stitched from its 12 horizon views."""
+
+    def __init__(self, views: ImageStore) -> None:
+        self.views = views
+
+    def panorama(self, scan: str, viewpoint: str) -> Image.Image:
+        return stitch_horizon_panorama(self.views, scan, viewpoint)
+
+    def view(self, scan: str, viewpoint: str, view_index: int) -> Image.Image:
+        return self.views.view(scan, viewpoint, view_index)
+
+    def close(self) -> None:
+        self.views.close()
+
+
+class CachedImageStore(ImageStore):
+    """An LRU cache of decoded images in front of another store.
+
+    Candidates are seen from several nodes and panoramas are re-shown at every step, so an episode
+    asks for the same pictures many times; decoding a jpg costs more than the memory to keep it.
+    Cached images are returned as copies so a caller that draws on one cannot corrupt the cache.
+    """
+
+    def __init__(self, inner: ImageStore, max_items: int = 1024) -> None:
+        if max_items < 1:
+            raise ValueError(f"max_items must be >= 1, got {max_items}")
+        self.inner = inner
+        self.max_items = max_items
+        self._cache: OrderedDict[tuple, Image.Image] = OrderedDict()
+        self._lock = threading.Lock()
+        self.hits = 0
+        self.misses = 0
+
+    def _get(self, key: tuple, load: Any) -> Image.Image:
+        with self._lock:
+            if key in self._cache:
+                self._cache.move_to_end(key)
+                self.hits += 1
+                return self._cache[key].copy()
+        image = load()
+        with self._lock:
+            self.misses += 1
+            self._cache[key] = image
+            self._cache.move_to_end(key)
+            while len(self._cache) > self.max_items:
+                self._cache.popitem(last=False)
+        return image.copy()
+
+    def panorama(self, scan: str, viewpoint: str) -> Image.Image:
+        return self._get(("pano", scan, viewpoint), lambda: self.inner.panorama(scan, viewpoint))
+
+    def view(self, scan: str, viewpoint: str, view_index: int) -> Image.Image:
+        return self._get(("view", scan, viewpoint, int(view_index)),
+                         lambda: self.inner.view(scan, viewpoint, view_index))
+
+    def close(self) -> None:
+        with self._lock:
+            self._cache.clear()
+        self.inner.close()
+
+
+def compose_side_by_side(images: Sequence[Image.Image], height: int | None = None) -> Image.Image:
+    """Concatenate images left to right after resizing each to one height (aspect kept).
+
+    A candidate node seen from several visited nodes shows all those views in one image block
+    (DESIGN.md §2), so the block must be a single picture. ``height`` defaults to the tallest input,
+    so no view loses resolution.
+    """
+    if not images:
+        raise ValueError("compose_side_by_side needs at least one image")
+    target_h = height if height is not None else max(img.height for img in images)
+    if target_h < 1:
+        raise ValueError(f"height must be >= 1, got {target_h}")
+    resized = []
+    for img in images:
+        img = img.convert("RGB")
+        if img.height != target_h:
+            width = max(1, round(img.width * target_h / img.height))
+            img = img.resize((width, target_h), Image.BILINEAR)
+        resized.append(img)
+    if len(resized) == 1:
+        return resized[0]
+    canvas = Image.new("RGB", (sum(img.width for img in resized), target_h))
+    x = 0
+    for img in resized:
+        canvas.paste(img, (x, 0))
+        x += img.width
+    return canvas
+
+
+def node_image(store: ImageStore, scan: str, spec: Any) -> Image.Image:
+    """The image of one prompt node from its spec (``prompt.NodeImage`` or anything shaped like it).
+
+    ``spec.kind == "panorama"``: the panorama of ``spec.viewpoint``; ``"views"``: the discrete views
+    ``spec.views = ((from_viewpoint, view_index), ...)`` side by side, in the given (visit) order.
+    """
+    kind = getattr(spec, "kind", None)
+    if kind == "panorama":
+        return store.panorama(scan, spec.viewpoint)
+    if kind == "views":
+        views = tuple(getattr(spec, "views", ()) or ())
+        if not views:
+            raise ValueError(f"node image of {getattr(spec, 'viewpoint', '?')!r} has kind 'views' but no views")
+        return compose_side_by_side([store.view(scan, from_vp, index) for from_vp, index in views])
+    raise ValueError(f"node image kind must be 'panorama' or 'views', got {kind!r}")
+
+
+@dataclass
+class ImageStoreConfig:
+    """Where the agent's images come from (maps onto the ``image_store`` section of eval configs)."""
+
+    kind: Literal["hdf5", "views", "skybox", "stitched"] = "views"
+    """``hdf5``: the authors' HDF5 view file at ``path`` (panoramas stitched from its views, or read
+    from ``skybox_root``); ``views``: MapGPT's view folder at ``path`` (same panorama rule);
+    ``skybox``: skybox panoramas under ``path``, discrete views from ``views_path``;
+    ``stitched``: views from ``path`` (an HDF5 file by suffix, else a folder), panoramas always stitched."""
+    path: Path | None = None
+    """Required by :func:`open_image_store`: the HDF5 file (``hdf5``), the view folder (``views``, ``stitched``) or the skybox root (``skybox``)."""
+    views_path: Path | None = None
+    """For ``skybox``: the discrete views (HDF5 file by suffix, else a view folder); optional."""
+    skybox_root: Path | None = None
+    """For ``hdf5`` / ``views``: read panoramas from this skybox root instead of stitching them."""
+    ext: str = "jpg"
+    """File extension of view folders."""
+    channel_order: ChannelOrder = "rgb"
+    """HDF5 only: ``bgr-as-stored`` keeps the BGR order the authors' checkpoint was trained on."""
+    cache_size: int = 0
+    """Decoded images kept in an LRU cache; 0 disables the cache."""
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("hdf5", "views", "skybox", "stitched"):
+            raise ValueError(f"kind must be one of hdf5, views, skybox, stitched; got {self.kind!r}")
+        if self.path is not None:
+            self.path = Path(self.path)
+        if self.views_path is not None:
+            self.views_path = Path(self.views_path)
+        if self.skybox_root is not None:
+            self.skybox_root = Path(self.skybox_root)
+        if self.channel_order not in ("rgb", "bgr-as-stored"):
+            raise ValueError(f"channel_order must be 'rgb' or 'bgr-as-stored', got {self.channel_order!r}")
+        if not self.ext.lstrip("."):
+            raise ValueError("ext must name a file extension such as 'jpg'")
+        if self.cache_size < 0:
+            raise ValueError(f"cache_size must be >= 0, got {self.cache_size}")
+        if self.views_path is not None and self.kind != "skybox":
+            raise ValueError(f"views_path is only used with kind 'skybox' (kind is {self.kind!r}); use path")
+        if self.skybox_root is not None and self.kind not in ("hdf5", "views"):
+            raise ValueError(f"skybox_root is only used with kind 'hdf5' or 'views' (kind is {self.kind!r})")
+        if self.kind == "hdf5" and self.path is not None and self.path.suffix.lower() not in HDF5_SUFFIXES:
+            raise ValueError(f"path must be an HDF5 file ({', '.join(HDF5_SUFFIXES)}) for kind 'hdf5', got {self.path}")
+
+
+def _open_views(path: Path, cfg: ImageStoreConfig) -> ImageStore:
+    if path.suffix.lower() in HDF5_SUFFIXES:
+        return HDF5ViewStore(path, channel_order=cfg.channel_order)
+    return ViewFolderStore(path, ext=cfg.ext)
+
+
+def open_image_store(cfg: ImageStoreConfig) -> ImageStore:
+    """Build the store ``cfg`` describes (files are checked now, images are read on demand)."""
+    if cfg.path is None:
+        raise ValueError(f"image store path is not set (kind {cfg.kind!r} needs path)")
+    store: ImageStore
+    if cfg.kind == "hdf5":
+        store = HDF5ViewStore(cfg.path, channel_order=cfg.channel_order)
+    elif cfg.kind == "views":
+        store = ViewFolderStore(cfg.path, ext=cfg.ext)
+    elif cfg.kind == "skybox":
+        views = _open_views(cfg.views_path, cfg) if cfg.views_path is not None else None
+        store = SkyboxPanoramaStore(cfg.path, views=views)
+    else:
+        store = StitchedPanoramaStore(_open_views(cfg.path, cfg))
+    if cfg.skybox_root is not None:
+        store = SkyboxPanoramaStore(cfg.skybox_root, views=store)
+    if cfg.cache_size > 0:
+        store = CachedImageStore(store, max_items=cfg.cache_size)
+    return store
