@@ -1,0 +1,146 @@
+"""The DUET adapter against a fake DUET env (DESIGN §3) and, when data is present, the built-in harness."""
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import pytest
+
+from harness_adapters.duet import TagaVLMDuetAgent, view_angles
+from tagavlm_plugin.agent_api import PRIVILEGED_KEYS, Action, NavAgent
+from tests.adapters.fake_duet_env import FakeDuetEnv, FrontierAgent, candidates
+
+N_EPISODES = 10
+
+
+def _run(batch_size: int, strip: bool = False, agent: NavAgent | None = None, **args):
+    env = FakeDuetEnv(batch_size=batch_size, n_episodes=N_EPISODES, strip_privileged=strip)
+    agent = agent or FrontierAgent()
+    duet = TagaVLMDuetAgent(SimpleNamespace(**args), env, agent=agent)
+    duet.test(use_dropout=False, feedback="argmax", allow_cheat=False, iters=None)
+    return env, duet, {r["instr_id"]: r["trajectory"] for r in duet.get_results()}
+
+
+def _reference(env: FakeDuetEnv, max_decisions: int = 15) -> dict[str, list[list[str]]]:
+    """Each episode alone, stepping the graph directly (no adapter, no sims): the expected paths."""
+    out = {}
+    for item in env.data:
+        agent = FrontierAgent()
+        from tagavlm_plugin.agent_api import Episode
+
+        agent.reset(Episode(item["instr_id"], item["scan"], item["path"][0], item["heading"], item["instruction"]))
+        here, path = item["path"][0], [[item["path"][0]]]
+        g = env.graphs[item["scan"]]
+        for _ in range(max_decisions):
+            action = agent.act({"viewpoint": here, "candidate": candidates(g, item["scan"], here, 0, None)})
+            if action.stop:
+                break
+            path.append(action.path)
+            here = action.path[-1]
+        out[item["instr_id"]] = path
+    return out
+
+
+@pytest.mark.parametrize("batch_size", [1, 3, 4])
+def test_trajectories_equal_reference_for_any_batch_size(batch_size):
+    env, _, got = _run(batch_size)
+    assert got == _reference(env)
+
+
+def test_paths_start_at_start_and_follow_graph_edges():
+    env, _, got = _run(4)
+    assert set(got) == {item["instr_id"] for item in env.data}
+    multi_hop = 0
+    for item in env.data:
+        traj = got[item["instr_id"]]
+        assert traj[0] == [item["path"][0]]
+        g = env.graphs[item["scan"]]
+        flat = [vp for hop in traj for vp in hop]
+        assert all(g.has_edge(a, b) for a, b in zip(flat, flat[1:])), traj
+        assert all(len(step) >= 1 for step in traj[1:])
+        multi_hop += sum(len(step) > 1 for step in traj[1:])
+    assert multi_hop > 0, "the scripted explorer should backtrack at least once"
+
+
+def test_privileged_keys_are_never_passed_or_needed():
+    _, duet, with_keys = _run(4)
+    assert not duet.agent.observed_keys & set(PRIVILEGED_KEYS)
+    assert {"viewpoint", "candidate", "instruction"} <= duet.agent.observed_keys
+    _, _, stripped = _run(4, strip=True)
+    assert stripped == with_keys
+
+
+def test_teleport_faces_the_view_in_which_the_target_was_seen():
+    env, _, got = _run(1)
+    calls = [c for c in env.env.sims[0].calls if c[0] == "newEpisode"]
+    expected = []  # batch 1: the episode's start, then one teleport per move, in data order
+    for item in env.data:
+        traj = got[item["instr_id"]]
+        expected.append((item["scan"], item["path"][0], item["heading"], 0.0))
+        for k in range(1, len(traj)):
+            hops = traj[k]
+            before = hops[-2] if len(hops) > 1 else traj[k - 1][-1]
+            cands = {c["viewpointId"]: c for c in candidates(env.graphs[item["scan"]], item["scan"], before, 0, None)}
+            expected.append((item["scan"], hops[-1], *view_angles(cands[hops[-1]]["pointId"])))
+    assert [c[1:] for c in calls[:len(expected)]] == expected
+
+
+def test_view_angles_follow_mattersim_convention():
+    assert view_angles(12) == (0.0, 0.0)
+    h, e = view_angles(35)
+    assert math.isclose(h, math.radians(330)) and math.isclose(e, math.radians(30))
+    h, e = view_angles(3)
+    assert math.isclose(h, math.radians(90)) and math.isclose(e, math.radians(-30))
+
+
+class _NeverStops(NavAgent):
+    name = "never_stops"
+
+    def reset_batch(self, episodes):
+        self.n = len(episodes)
+
+    def act_batch(self, observations, indices=None):
+        return [Action.move([ob["candidate"][0]["viewpointId"]]) for ob in observations]
+
+
+def test_budget_from_args_ends_every_episode():
+    _, _, got = _run(4, agent=_NeverStops(), max_action_len=3)
+    assert all(len(traj) == 1 + 3 for traj in got.values())
+
+
+class _Teleporter(NavAgent):
+    name = "teleporter"
+
+    def reset_batch(self, episodes):
+        pass
+
+    def act_batch(self, observations, indices=None):
+        return [Action.move(["nowhere"]) for _ in observations]
+
+
+def test_unobserved_hop_is_refused_with_the_hop_named():
+    with pytest.raises(ValueError, match=r"-> nowhere .*not an observed edge"):
+        _run(2, agent=_Teleporter())
+
+
+def test_evaluate_reuses_env_eval_metrics_and_iters_runs_that_many_batches():
+    env = FakeDuetEnv(batch_size=4, n_episodes=N_EPISODES)
+    duet = TagaVLMDuetAgent(SimpleNamespace(), env, agent=FrontierAgent())
+    avg, per_episode = duet.evaluate()
+    assert set(avg) == {"nav_error", "sr", "steps"} and len(per_episode["instr_id"]) == N_EPISODES
+    env.reset_calls = 0
+    duet.test(iters=2)
+    assert env.reset_calls == 2 and len(duet.get_results()) == 8
+    detailed = duet.get_results(detailed_output=True)
+    assert all("details" in r for r in detailed)
+
+
+def test_missing_tagavlm_config_is_a_clear_error():
+    with pytest.raises(ValueError, match="tagavlm_config"):
+        TagaVLMDuetAgent(SimpleNamespace(), FakeDuetEnv(batch_size=1, n_episodes=1))
+
+
+def test_non_greedy_feedback_is_refused():
+    duet = TagaVLMDuetAgent(SimpleNamespace(), FakeDuetEnv(batch_size=1, n_episodes=1), agent=FrontierAgent())
+    with pytest.raises(ValueError, match="argmax"):
+        duet.test(feedback="sample")
