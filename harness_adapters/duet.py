@@ -25,8 +25,9 @@ import logging
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
+from harness_adapters.builtin.candidates import view_elevation, view_heading
 from tagavlm_plugin.agent_api import PRIVILEGED_KEYS, Action, Episode, NavAgent
-from tagavlm_plugin.constants import HORIZON_ROW, MAX_DECISIONS, VIEW_STEP_RAD, VIEWS_PER_ROW
+from tagavlm_plugin.constants import MAX_DECISIONS
 
 logger = logging.getLogger(__name__)
 
@@ -40,9 +41,7 @@ MAX_ACTION_LEN_ARG = "max_action_len"
 
 def view_angles(point_id: int) -> tuple[float, float]:
     """Absolute (heading, elevation) in radians of discrete view ``point_id`` (MatterSim convention)."""
-    heading = (point_id % VIEWS_PER_ROW) * VIEW_STEP_RAD
-    elevation = (point_id // VIEWS_PER_ROW - HORIZON_ROW) * VIEW_STEP_RAD
-    return heading, elevation
+    return view_heading(point_id), view_elevation(point_id)
 
 
 def visible_observation(ob: dict, privileged: bool = False) -> dict:

@@ -144,3 +144,34 @@ def test_non_greedy_feedback_is_refused():
     duet = TagaVLMDuetAgent(SimpleNamespace(), FakeDuetEnv(batch_size=1, n_episodes=1), agent=FrontierAgent())
     with pytest.raises(ValueError, match="argmax"):
         duet.test(feedback="sample")
+
+
+BUILTIN_EPISODES = 12
+
+
+def test_duet_adapter_on_builtin_env_equals_builtin_runner(data_dir):
+    """Real connectivity: the adapter driving the built-in env walks exactly what the built-in runner walks."""
+    from harness_adapters.builtin.connectivity import Connectivity
+    from harness_adapters.builtin.env import R2RBatchEnv
+    from harness_adapters.builtin.episodes import load_episodes
+    from harness_adapters.builtin.runner import run_episodes
+
+    connectivity = Connectivity(data_dir)
+    items = load_episodes(data_dir, "val_unseen")[:BUILTIN_EPISODES]
+    runner_env = R2RBatchEnv(data_dir, "val_unseen", batch_size=4, connectivity=connectivity, episodes=items)
+    expected = {r.instr_id: r.trajectory for r in run_episodes(runner_env, FrontierAgent(), items)}
+
+    env = R2RBatchEnv(data_dir, "val_unseen", batch_size=4, connectivity=connectivity, episodes=list(items))
+    duet = TagaVLMDuetAgent(SimpleNamespace(max_action_len=15), env, agent=FrontierAgent())
+    duet.test()
+    got = {r["instr_id"]: r["trajectory"] for r in duet.get_results()}
+    assert got == expected
+    assert sum(len(step) > 1 for traj in got.values() for step in traj[1:]) > 0
+    for item in items:
+        traj = got[item["instr_id"]]
+        assert traj[0][0] == item["path"][0]
+        flat = [vp for step in traj for vp in step]
+        graph = connectivity.graph(item["scan"])
+        assert all(graph.is_edge(a, b) for a, b in zip(flat, flat[1:]))
+    avg, _ = duet.evaluate()
+    assert {"sr", "spl", "nav_error"} <= set(avg)
