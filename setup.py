@@ -41,6 +41,8 @@ setup(
         "console_scripts": ["tagavlm = harness_adapters.cli:main"],
         "tagavlm.harness_adapters": [
             "builtin = harness_adapters.builtin:ADAPTER",
+            "duet = harness_adapters.duet:ADAPTER",
+            "mapgpt = harness_adapters.mapgpt:ADAPTER",
         ],
     },
 )

@@ -1,0 +1,42 @@
+"""``tagavlm list-adapters``: entry-point discovery, listing format, broken adapters reported."""
+from __future__ import annotations
+
+import argparse
+from importlib import metadata
+
+from harness_adapters import cli_list_adapters as cli
+
+GROUP = cli.ENTRY_POINT_GROUP
+
+
+def _fake_entry_points(monkeypatch, *eps: metadata.EntryPoint) -> None:
+    def entry_points(group=None):
+        assert group == GROUP
+        return list(eps)
+
+    monkeypatch.setattr(cli.metadata, "entry_points", entry_points)
+
+
+def test_lists_loaded_adapters_and_reports_broken_ones(monkeypatch, capsys):
+    _fake_entry_points(
+        monkeypatch,
+        metadata.EntryPoint("zeta", "harness_adapters.cli_list_adapters:AdapterListing", GROUP),
+        metadata.EntryPoint("broken", "no_such_module_for_tagavlm:ADAPTER", GROUP),
+    )
+    listings = cli.discover_adapters()
+    assert [item.name for item in listings] == ["broken", "zeta"]
+    assert listings[0].error and "no_such_module_for_tagavlm" in listings[0].error
+    assert listings[1].error is None and listings[1].description.startswith("One line of")
+
+    parser = argparse.ArgumentParser()
+    cli.add_list_adapters_command(parser.add_subparsers())
+    args = parser.parse_args(["list-adapters"])
+    assert args.func(args) == 1
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("broken") and "failed to load" in out[0]
+    assert out[1].startswith("zeta ")
+
+
+def test_empty_group_says_how_to_register(monkeypatch):
+    _fake_entry_points(monkeypatch)
+    assert "pip install -e ." in cli.format_listing(cli.discover_adapters())
