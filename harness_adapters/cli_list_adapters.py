@@ -4,17 +4,23 @@
 
 Adapters are found through the ``tagavlm.harness_adapters`` entry-point group (``setup.py``), so a
 third-party package can add its own next to ``builtin``, ``duet`` and ``mapgpt``. Each entry point
-names an object with ``name`` / ``description`` / ``entry`` attributes (``registry.AdapterInfo``);
-one that fails to load is listed with its error rather than hiding the others.
+names a :class:`~harness_adapters.registry.AdapterInfo`. In a checkout that is not pip-installed
+(no entry-point metadata) the adapters shipped here are listed. Unlike
+:func:`harness_adapters.registry.list_adapters`, one that fails to load is listed with its error
+rather than hiding the others, which is what a user debugging an installation needs.
 """
 from __future__ import annotations
 
 import argparse
+import importlib
 from dataclasses import dataclass
 from importlib import metadata
 
-ENTRY_POINT_GROUP = "tagavlm.harness_adapters"
-"""Entry-point group every harness adapter registers under."""
+from harness_adapters.registry import BUILTIN_ADAPTERS, ENTRY_POINT_GROUP, AdapterInfo
+
+SHIPPED_ADAPTERS = tuple(dict.fromkeys(
+    BUILTIN_ADAPTERS + ("harness_adapters.duet:ADAPTER", "harness_adapters.mapgpt:ADAPTER")))
+"""Listed when the group is empty (a plain checkout): every adapter this package declares."""
 
 
 @dataclass(frozen=True)
@@ -23,31 +29,43 @@ class AdapterListing:
 
     name: str
     target: str
+    """The agent factory (``module:attribute``), or the entry point's value when it failed to load."""
     description: str
     error: str | None = None
 
 
 def discover_adapters() -> list[AdapterListing]:
-    """Load every entry point of :data:`ENTRY_POINT_GROUP`, sorted by name."""
+    """Load every adapter of :data:`ENTRY_POINT_GROUP` (or the shipped ones), sorted by name."""
+    specs = [(ep.name, ep.value, ep.load) for ep in metadata.entry_points(group=ENTRY_POINT_GROUP)]
+    if not specs:
+        specs = [(spec.rpartition(":")[0].rpartition(".")[2], spec, _importer(spec)) for spec in SHIPPED_ADAPTERS]
     listings = []
-    for ep in metadata.entry_points(group=ENTRY_POINT_GROUP):
+    for name, target, load in specs:
         try:
-            info = ep.load()
+            info = load()
+            if not isinstance(info, AdapterInfo):
+                raise TypeError(f"{target} is a {type(info).__name__}, not an AdapterInfo")
         except Exception as exc:  # an adapter with a missing optional dependency must not hide the rest
-            listings.append(AdapterListing(ep.name, ep.value, "", f"{type(exc).__name__}: {exc}"))
+            listings.append(AdapterListing(name, target, "", f"{type(exc).__name__}: {exc}"))
             continue
-        description = getattr(info, "description", None) or (getattr(info, "__doc__", None) or "").strip()
-        target = getattr(info, "entry", None) or ep.value
-        listings.append(AdapterListing(str(getattr(info, "name", None) or ep.name), str(target),
-                                       str(description).splitlines()[0] if description else ""))
+        factory = info.agent_factory if isinstance(info.agent_factory, str) else \
+            f"{info.agent_factory.__module__}:{info.agent_factory.__qualname__}"
+        listings.append(AdapterListing(info.name, factory, info.description))
     return sorted(listings, key=lambda item: item.name)
+
+
+def _importer(spec: str):
+    def load() -> object:
+        module_name, _, attr = spec.partition(":")
+        return getattr(importlib.import_module(module_name), attr)
+
+    return load
 
 
 def format_listing(listings: list[AdapterListing]) -> str:
     """The table printed by the command (name, entry, description or load error)."""
     if not listings:
-        return (f"no adapters registered in entry-point group {ENTRY_POINT_GROUP!r}; "
-                "install the package (pip install -e .) so its entry points exist")
+        return f"no adapters registered in entry-point group {ENTRY_POINT_GROUP!r}"
     width = max(len(item.name) for item in listings)
     target_width = max(len(item.target) for item in listings)
     lines = []

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from typing import Any, Sequence
 
 from harness_adapters.builtin.candidates import view_elevation, view_heading
+from harness_adapters.registry import AdapterInfo
 from tagavlm_plugin.agent_api import PRIVILEGED_KEYS, Action, Episode, NavAgent
 from tagavlm_plugin.constants import MAX_DECISIONS
 
@@ -236,18 +237,9 @@ def build_tagavlm_from_args(args: Any) -> NavAgent:
     return TagaVLMAgent.from_config(config)
 
 
-def _adapter_info() -> Any:
-    from harness_adapters.registry import AdapterInfo
-
-    return AdapterInfo(
-        name="duet",
-        description="TagaVLMDuetAgent(args, env, rank=0): DUET's agent contract, teleporting moves",
-        entry=f"{__name__}:TagaVLMDuetAgent",
-    )
-
-
-def __getattr__(name: str) -> Any:
-    # ADAPTER is built on first access so importing this module never needs the registry.
-    if name == "ADAPTER":
-        return _adapter_info()
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+ADAPTER = AdapterInfo(
+    name="duet",
+    description="DUET drop-in: TagaVLMDuetAgent(args, env, rank=0) wraps any NavAgent (TagaVLM by default); teleporting moves",
+    agent_factory=f"{__name__}:TagaVLMDuetAgent",
+)
+"""Entry point of group ``tagavlm.harness_adapters`` (``setup.py``); the factory is the agent class."""

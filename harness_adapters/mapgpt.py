@@ -20,6 +20,7 @@ from __future__ import annotations
 from typing import Any
 
 from harness_adapters.duet import HarnessNavAgent, _EpisodeState
+from harness_adapters.registry import AdapterInfo
 from tagavlm_plugin.agent_api import Action
 from tagavlm_plugin.constants import VIEWS_PER_ROW
 
@@ -84,17 +85,9 @@ class TagaVLMMapGPTAgent(HarnessNavAgent):
             raise RuntimeError(f"episode {ob['instr_id']}: stepped to {arrived}, expected {target}")
 
 
-def _adapter_info() -> Any:
-    from harness_adapters.registry import AdapterInfo
-
-    return AdapterInfo(
-        name="mapgpt",
-        description="TagaVLMMapGPTAgent(args, env): MapGPT's batch-1 contract, rotate-then-move actions",
-        entry=f"{__name__}:TagaVLMMapGPTAgent",
-    )
-
-
-def __getattr__(name: str) -> Any:
-    if name == "ADAPTER":
-        return _adapter_info()
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+ADAPTER = AdapterInfo(
+    name="mapgpt",
+    description="MapGPT drop-in: TagaVLMMapGPTAgent(args, env) with MapGPT's batch-1 contract; rotate-then-move actions",
+    agent_factory=f"{__name__}:TagaVLMMapGPTAgent",
+)
+"""Entry point of group ``tagavlm.harness_adapters`` (``setup.py``); the factory is the agent class."""

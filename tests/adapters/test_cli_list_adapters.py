@@ -20,13 +20,15 @@ def _fake_entry_points(monkeypatch, *eps: metadata.EntryPoint) -> None:
 def test_lists_loaded_adapters_and_reports_broken_ones(monkeypatch, capsys):
     _fake_entry_points(
         monkeypatch,
-        metadata.EntryPoint("zeta", "harness_adapters.cli_list_adapters:AdapterListing", GROUP),
+        metadata.EntryPoint("zeta", "harness_adapters.duet:ADAPTER", GROUP),
         metadata.EntryPoint("broken", "no_such_module_for_tagavlm:ADAPTER", GROUP),
+        metadata.EntryPoint("wrong_type", "harness_adapters.cli_list_adapters:AdapterListing", GROUP),
     )
     listings = cli.discover_adapters()
-    assert [item.name for item in listings] == ["broken", "zeta"]
+    assert [item.name for item in listings] == ["broken", "duet", "wrong_type"]
     assert listings[0].error and "no_such_module_for_tagavlm" in listings[0].error
-    assert listings[1].error is None and listings[1].description.startswith("One line of")
+    assert listings[1].error is None and listings[1].target == "harness_adapters.duet:TagaVLMDuetAgent"
+    assert "not an AdapterInfo" in listings[2].error
 
     parser = argparse.ArgumentParser()
     cli.add_list_adapters_command(parser.add_subparsers())
@@ -34,9 +36,18 @@ def test_lists_loaded_adapters_and_reports_broken_ones(monkeypatch, capsys):
     assert args.func(args) == 1
     out = capsys.readouterr().out.splitlines()
     assert out[0].startswith("broken") and "failed to load" in out[0]
-    assert out[1].startswith("zeta ")
+    assert out[1].startswith("duet ") and "DUET drop-in" in out[1]
 
 
-def test_empty_group_says_how_to_register(monkeypatch):
+def test_plain_checkout_lists_the_shipped_adapters(monkeypatch):
     _fake_entry_points(monkeypatch)
-    assert "pip install -e ." in cli.format_listing(cli.discover_adapters())
+    listings = cli.discover_adapters()
+    assert {"builtin", "duet", "mapgpt"} <= {item.name for item in listings}
+    assert not [item for item in listings if item.error]
+    from harness_adapters.duet import TagaVLMDuetAgent
+    from harness_adapters.mapgpt import TagaVLMMapGPTAgent
+    from harness_adapters.registry import AdapterInfo
+
+    factories = {item.name: item.target for item in listings}
+    assert AdapterInfo("x", "", factories["duet"]).load_factory() is TagaVLMDuetAgent
+    assert AdapterInfo("x", "", factories["mapgpt"]).load_factory() is TagaVLMMapGPTAgent
