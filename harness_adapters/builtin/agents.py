@@ -1,0 +1,92 @@
+"""Agent registry of the built-in harness: ``register_agent(name, factory)`` / ``build_agent``.
+
+A factory is called as ``factory(eval_config, env) -> NavAgent``. It owns the validation of
+``eval_config.agent_options`` (a free mapping in :class:`EvalConfig`): map it onto the agent's own
+options dataclass with ``config_utils.from_dict(Options, options, "agent_options")`` so that a bad
+key fails as ``unknown config key agent_options.foo``. A factory may be registered as a
+``"module:function"`` string so that heavy agents (TagaVLM imports torch) load only when built.
+"""
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Union
+
+from tagavlm_plugin.agent_api import NavAgent
+from tagavlm_plugin.config_utils import ConfigError, from_dict
+
+if TYPE_CHECKING:
+    from .env import R2RBatchEnv
+
+AgentFactory = Callable[[Any, "R2RBatchEnv"], NavAgent]
+_FACTORIES: dict[str, Union[AgentFactory, str]] = {}
+
+
+def register_agent(name: str, factory: Union[AgentFactory, str], overwrite: bool = False) -> None:
+    """Make ``name`` buildable; ``factory`` is a callable or a lazy ``"module:function"`` string."""
+    if not name or not isinstance(name, str):
+        raise ValueError(f"agent name must be a non-empty string, got {name!r}")
+    if name in _FACTORIES and not overwrite:
+        raise ValueError(f"agent {name!r} is already registered (pass overwrite=True to replace it)")
+    if isinstance(factory, str) and ":" not in factory:
+        raise ValueError(f"lazy factory {factory!r} must look like 'module:function'")
+    _FACTORIES[name] = factory
+
+
+def available_agents() -> list[str]:
+    return sorted(_FACTORIES)
+
+
+def resolve_factory(factory: Union[AgentFactory, str]) -> AgentFactory:
+    """Import a ``"module:function"`` factory (or return a callable unchanged)."""
+    if callable(factory):
+        return factory
+    module_name, attr = factory.split(":", 1)
+    return getattr(importlib.import_module(module_name), attr)
+
+
+def build_agent(name: str, eval_config: Any, env: "R2RBatchEnv") -> NavAgent:
+    """Build the agent registered as ``name``; an unknown name raises ConfigError naming ``agent``."""
+    if name not in _FACTORIES:
+        raise ConfigError(f"agent: unknown agent {name!r} (available: {', '.join(available_agents())})")
+    agent = resolve_factory(_FACTORIES[name])(eval_config, env)
+    if not isinstance(agent, NavAgent):
+        raise TypeError(f"factory of agent {name!r} returned {type(agent).__name__}, not a NavAgent")
+    return agent
+
+
+@dataclass(frozen=True)
+class _NoOptions:
+    """Options of an agent that takes none: any key is unknown."""
+
+
+def _options(eval_config: Any) -> dict:
+    return dict(getattr(eval_config, "agent_options", None) or {})
+
+
+def _shortest(eval_config: Any, env: "R2RBatchEnv") -> NavAgent:
+    from .baselines import ShortestAgent
+
+    from_dict(_NoOptions, _options(eval_config), "agent_options")
+    return ShortestAgent(env.shortest_paths)
+
+
+def _random(eval_config: Any, env: "R2RBatchEnv") -> NavAgent:
+    from .baselines import RandomAgent, RandomAgentOptions
+
+    opts = from_dict(RandomAgentOptions, _options(eval_config), "agent_options")
+    seed = opts.seed if opts.seed is not None else int(getattr(eval_config, "seed", 0))
+    return RandomAgent(seed=seed, max_moves=opts.max_moves)
+
+
+def _stop(eval_config: Any, env: "R2RBatchEnv") -> NavAgent:
+    from .baselines import StopAgent
+
+    from_dict(_NoOptions, _options(eval_config), "agent_options")
+    return StopAgent()
+
+
+register_agent("shortest", _shortest)
+register_agent("random", _random)
+register_agent("stop", _stop)

@@ -1,0 +1,211 @@
+"""Matterport3D connectivity files → navigation graphs, exactly as DUET's ``load_nav_graphs``.
+
+One ``{scan}_connectivity.json`` per scan lists every panorama viewpoint with its camera ``pose``
+(row-major 4x4; position = ``pose[3], pose[7], pose[11]``, metres, z up), ``included`` and
+``unobstructed``. DUET adds the undirected edge (i, j) when ``i.included and unobstructed[j] and
+j.included`` with the 3-D Euclidean distance (float64, from the JSON values) as weight; we do the
+same so that shortest paths (networkx Dijkstra, same tie-breaking) and distances match DUET's
+``env.shortest_paths`` / ``env.shortest_distances`` bit for bit.
+
+Positions used for angles (candidate headings, ``navigableLocations``) are float32, because
+MatterSim stores viewpoint positions as ``float`` and computes its relative angles from them.
+
+All-pairs shortest paths are expensive for the big scans (up to ~350 viewpoints), so they are
+computed lazily per scan on first access and cached on the :class:`ScanGraph`.
+"""
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+
+import networkx as nx
+import numpy as np
+
+CONNECTIVITY_DIRNAME = "connectivity"
+"""Sub-folder of a data dir that holds ``{scan}_connectivity.json`` and ``scans.txt``."""
+CONNECTIVITY_SUFFIX = "_connectivity.json"
+SCANS_FILENAME = "scans.txt"
+POSE_LEN = 16
+"""A pose is a row-major 4x4 matrix; the translation sits at flat indices 3, 7, 11."""
+POSE_TRANSLATION = (3, 7, 11)
+
+
+@dataclass
+class ScanGraph:
+    """The navigation graph of one scan plus per-viewpoint positions.
+
+    ``viewpoints`` lists the *included* viewpoints in file order; ``index[vp]`` is the row of
+    ``positions`` (float32, (N, 3)) for that viewpoint. ``graph`` is DUET's networkx graph
+    (nodes carry ``position`` as float64, like DUET).
+    """
+
+    scan: str
+    viewpoints: list[str]
+    positions: np.ndarray  # (N, 3) float32
+    graph: nx.Graph
+    file_index: dict[str, int]
+    """Position of each viewpoint in the connectivity file (MatterSim's ``ViewPoint.ix``)."""
+    index: dict[str, int] = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.index = {vp: i for i, vp in enumerate(self.viewpoints)}
+
+    def __contains__(self, viewpoint: object) -> bool:
+        return viewpoint in self.index
+
+    def check_viewpoint(self, viewpoint: str, what: str = "viewpoint") -> None:
+        """Raise ValueError naming the scan when ``viewpoint`` is not an included viewpoint."""
+        if viewpoint not in self.index:
+            raise ValueError(f"{what} {viewpoint!r} is not an included viewpoint of scan {self.scan}")
+
+    def position(self, viewpoint: str) -> np.ndarray:
+        """float32 (3,) position of ``viewpoint``."""
+        self.check_viewpoint(viewpoint)
+        return self.positions[self.index[viewpoint]]
+
+    def neighbors(self, viewpoint: str) -> list[str]:
+        """Graph neighbours in insertion order (the connectivity file's order)."""
+        return list(self.graph.adj[viewpoint])
+
+    def is_edge(self, a: str, b: str) -> bool:
+        return self.graph.has_edge(a, b)
+
+    @cached_property
+    def _all_pairs(self) -> tuple[dict[str, dict[str, float]], dict[str, dict[str, list[str]]]]:
+        distances: dict[str, dict[str, float]] = {}
+        paths: dict[str, dict[str, list[str]]] = {}
+        for source, (dist, path) in nx.all_pairs_dijkstra(self.graph):
+            distances[source] = dist
+            paths[source] = path
+        return distances, paths
+
+    @property
+    def shortest_distances(self) -> dict[str, dict[str, float]]:
+        """``d[a][b]`` geodesic metres (DUET's ``shortest_distances[scan]``); computed on first use."""
+        return self._all_pairs[0]
+
+    @property
+    def shortest_paths(self) -> dict[str, dict[str, list[str]]]:
+        """``p[a][b]`` Dijkstra path, both ends included (DUET's ``shortest_paths[scan]``)."""
+        return self._all_pairs[1]
+
+    def distance(self, a: str, b: str) -> float:
+        """Geodesic distance; ``inf`` when ``b`` is unreachable from ``a`` (disconnected islands)."""
+        return self.shortest_distances[a].get(b, math.inf)
+
+
+def connectivity_dir(data_dir: str | Path) -> Path:
+    return Path(data_dir) / CONNECTIVITY_DIRNAME
+
+
+def read_scan_list(data_dir: str | Path) -> list[str]:
+    """Scans named in ``{data_dir}/connectivity/scans.txt`` (raises FileNotFoundError naming it)."""
+    path = connectivity_dir(data_dir) / SCANS_FILENAME
+    if not path.is_file():
+        raise FileNotFoundError(f"scan list not found: {path}")
+    return [line.strip() for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]
+
+
+def load_scan_graph(data_dir: str | Path, scan: str) -> ScanGraph:
+    """Read ``{data_dir}/connectivity/{scan}_connectivity.json`` into a :class:`ScanGraph`."""
+    path = connectivity_dir(data_dir) / f"{scan}{CONNECTIVITY_SUFFIX}"
+    if not path.is_file():
+        raise FileNotFoundError(f"connectivity file for scan {scan!r} not found: {path}")
+    try:
+        items = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON: {exc}") from None
+    if not isinstance(items, list):
+        raise ValueError(f"{path}: expected a list of viewpoints, got {type(items).__name__}")
+    for k, item in enumerate(items):
+        for key in ("image_id", "pose", "included", "unobstructed"):
+            if key not in item:
+                raise ValueError(f"{path}: viewpoint #{k} has no {key!r}")
+        if len(item["pose"]) != POSE_LEN:
+            raise ValueError(f"{path}: viewpoint {item['image_id']} has a pose of {len(item['pose'])} values, expected {POSE_LEN}")
+        if len(item["unobstructed"]) != len(items):
+            raise ValueError(f"{path}: viewpoint {item['image_id']} has {len(item['unobstructed'])} unobstructed flags for {len(items)} viewpoints")
+
+    def translation(item: dict) -> tuple[float, float, float]:
+        pose = item["pose"]
+        return (pose[POSE_TRANSLATION[0]], pose[POSE_TRANSLATION[1]], pose[POSE_TRANSLATION[2]])
+
+    graph = nx.Graph()
+    viewpoints: list[str] = []
+    for item in items:
+        if not item["included"]:
+            continue
+        viewpoints.append(item["image_id"])
+        graph.add_node(item["image_id"], position=np.array(translation(item)))
+    for item in items:
+        if not item["included"]:
+            continue
+        xi = translation(item)
+        for j, free in enumerate(item["unobstructed"]):
+            other = items[j]
+            if free and other["included"]:
+                xj = translation(other)
+                # float64 from the JSON values, written as DUET does (sum of squares ** 0.5).
+                weight = ((xi[0] - xj[0]) ** 2 + (xi[1] - xj[1]) ** 2 + (xi[2] - xj[2]) ** 2) ** 0.5
+                graph.add_edge(item["image_id"], other["image_id"], weight=weight)
+    positions = np.array([translation(graph_item) for graph_item in items if graph_item["included"]],
+                         dtype=np.float32).reshape(-1, 3)  # (N, 3)
+    file_index = {item["image_id"]: k for k, item in enumerate(items)}
+    return ScanGraph(scan=scan, viewpoints=viewpoints, positions=positions, graph=graph, file_index=file_index)
+
+
+class _PerScan(Mapping):
+    """A read-only ``mapping[scan]`` that loads the scan's table on first access."""
+
+    def __init__(self, connectivity: "Connectivity", attr: str) -> None:
+        self._connectivity = connectivity
+        self._attr = attr
+
+    def __getitem__(self, scan: str):
+        return getattr(self._connectivity.graph(scan), self._attr)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._connectivity.scans)
+
+    def __len__(self) -> int:
+        return len(self._connectivity.scans)
+
+    def __contains__(self, scan: object) -> bool:
+        return scan in self._connectivity.scans
+
+
+class Connectivity:
+    """All navigation graphs of a data dir, each loaded and cached on first use.
+
+    ``shortest_paths[scan][a][b]`` and ``shortest_distances[scan][a][b]`` behave like DUET's
+    dict-of-dicts but only compute a scan's all-pairs table when it is first indexed.
+    """
+
+    def __init__(self, data_dir: str | Path, scans: list[str] | None = None) -> None:
+        self.data_dir = Path(data_dir)
+        self.scans: list[str] = list(scans) if scans is not None else read_scan_list(self.data_dir)
+        self._scan_set = set(self.scans)
+        self._graphs: dict[str, ScanGraph] = {}
+        self.shortest_paths: Mapping[str, dict[str, dict[str, list[str]]]] = _PerScan(self, "shortest_paths")
+        self.shortest_distances: Mapping[str, dict[str, dict[str, float]]] = _PerScan(self, "shortest_distances")
+
+    def graph(self, scan: str) -> ScanGraph:
+        """The :class:`ScanGraph` of ``scan``; an unknown scan raises ValueError naming it."""
+        cached = self._graphs.get(scan)
+        if cached is not None:
+            return cached
+        if scan not in self._scan_set:
+            raise ValueError(
+                f"unknown scan {scan!r}: not listed in {connectivity_dir(self.data_dir) / SCANS_FILENAME}"
+            )
+        graph = self._graphs[scan] = load_scan_graph(self.data_dir, scan)
+        return graph
+
+    @property
+    def graphs(self) -> Mapping[str, nx.Graph]:
+        """DUET-style ``graphs[scan]`` (networkx graphs), loaded lazily."""
+        return _PerScan(self, "graph")
