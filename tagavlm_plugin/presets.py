@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from transformers import Qwen2Config, SiglipVisionConfig
+from transformers import PreTrainedTokenizerFast, Qwen2Config, SiglipVisionConfig
 
 from .configuration import TagaVLMConfig
 
@@ -17,6 +17,11 @@ TINY_VOCAB_SIZE = 320
 """Vocabulary of the tiny LLM; the image placeholder is its last id."""
 TINY_IMAGE_TOKEN_ID = TINY_VOCAB_SIZE - 1
 """``<image>`` placeholder id of the tiny config."""
+
+NUM_BYTE_TOKENS = 256
+"""Byte-level vocabulary of the tiny tokenizer: any text encodes, one id per UTF-8 byte."""
+TINY_SPECIAL_TOKENS = {"<|endoftext|>": NUM_BYTE_TOKENS, "<|im_start|>": NUM_BYTE_TOKENS + 1, "<|im_end|>": NUM_BYTE_TOKENS + 2}
+"""Qwen2-style specials of the tiny tokenizer (pad = eos = ``<|endoftext|>``)."""
 
 TINY_VISION: dict[str, Any] = {
     "hidden_size": 32,
@@ -61,4 +66,28 @@ def tiny_config(
     )
 
 
-__all__ = ["tiny_config", "TINY_IMAGE_TOKEN_ID", "TINY_VOCAB_SIZE"]
+def tiny_tokenizer() -> PreTrainedTokenizerFast:
+    """A byte-level tokenizer for ``tiny_config()`` models: ids 0..255 are the 256 byte symbols, then the Qwen2
+    ChatML specials, and ``<image>`` = ``TINY_IMAGE_TOKEN_ID``. No merges, so it needs no files."""
+    from tokenizers import Tokenizer, decoders, models, pre_tokenizers
+
+    alphabet = sorted(pre_tokenizers.ByteLevel.alphabet())
+    vocab = {symbol: index for index, symbol in enumerate(alphabet)}
+    backend = Tokenizer(models.BPE(vocab=vocab, merges=[]))
+    backend.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False, use_regex=False)
+    backend.decoder = decoders.ByteLevel()
+    tokenizer = PreTrainedTokenizerFast(tokenizer_object=backend)
+    specials = [*TINY_SPECIAL_TOKENS, "<image>"]
+    ids = {**TINY_SPECIAL_TOKENS, "<image>": TINY_IMAGE_TOKEN_ID}
+    # Fill the gap up to the image id so every special lands on its fixed id.
+    fillers = [f"<|unused_{index}|>" for index in range(NUM_BYTE_TOKENS + len(TINY_SPECIAL_TOKENS), TINY_IMAGE_TOKEN_ID)]
+    tokenizer.add_special_tokens({"additional_special_tokens": [*specials[:-1], *fillers, "<image>"]})
+    tokenizer.pad_token = tokenizer.eos_token = "<|endoftext|>"
+    for token, expected in ids.items():
+        actual = tokenizer.convert_tokens_to_ids(token)
+        if actual != expected:
+            raise RuntimeError(f"tiny tokenizer put {token} at id {actual}, expected {expected}")
+    return tokenizer
+
+
+__all__ = ["tiny_config", "tiny_tokenizer", "TINY_IMAGE_TOKEN_ID", "TINY_VOCAB_SIZE"]

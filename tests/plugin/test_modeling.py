@@ -310,3 +310,47 @@ def test_gradients_reach_star_projector_and_not_frozen_vision():
     assert star_grad is not None and star_grad.abs().sum() > 0
     assert model.model.multi_modal_projector.linear_1.weight.grad is not None
     assert all(p.grad is None and not p.requires_grad for p in model.vision_tower.parameters())
+
+
+# --- processing -------------------------------------------------------------------------------
+from PIL import Image  # noqa: E402
+
+from tagavlm_plugin.presets import tiny_tokenizer  # noqa: E402
+from tagavlm_plugin.processing import TagaVLMImageProcessor, TagaVLMProcessor, expand_to_square  # noqa: E402
+
+
+def test_expand_to_square_centres_on_the_mean_colour():
+    image = Image.new("RGB", (6, 2), (255, 0, 0))
+    square = expand_to_square(image, (127, 127, 127))
+    assert square.size == (6, 6)
+    assert square.getpixel((0, 0)) == (127, 127, 127) and square.getpixel((0, 5)) == (127, 127, 127)
+    assert square.getpixel((3, 2)) == (255, 0, 0) and square.getpixel((3, 3)) == (255, 0, 0)
+    assert square.getpixel((3, 1)) == (127, 127, 127) and square.getpixel((3, 4)) == (127, 127, 127)
+
+
+def test_image_processor_pads_resizes_and_normalises():
+    processor = TagaVLMImageProcessor(image_size=8)
+    pixels = processor([Image.new("RGB", (16, 4), (255, 255, 255)), Image.new("RGB", (3, 3), (0, 0, 0))])
+    assert pixels.shape == (2, 3, 8, 8) and pixels.dtype == torch.float32
+    assert torch.allclose(pixels[0, :, 0, 0], torch.full((3,), (127 / 255 - 0.5) / 0.5))  # padding
+    assert (pixels[0, :, 4, 4] > 0.9).all()  # white centre row (bicubic blends the edge a little)
+    assert torch.allclose(pixels[1], -torch.ones(3, 8, 8))  # black everywhere
+
+
+def test_processor_one_placeholder_per_image_left_padding_row_major_pixels():
+    config = tiny_config()
+    processor = TagaVLMProcessor.from_model_config(tiny_tokenizer(), config)
+    red, green, blue = (Image.new("RGB", (5, 5), colour) for colour in [(255, 0, 0), (0, 255, 0), (0, 0, 255)])
+    batch = processor(["ab<image>c<image>d", "x<image>"], [[red, green], [blue]])
+    ids, mask = batch["input_ids"], batch["attention_mask"]
+    assert (ids == config.image_token_id).sum(-1).tolist() == [2, 1]
+    assert mask[0].all() and mask[1, 0] == 0 and mask[1, -1] == 1  # left padding
+    assert batch["pixel_values"].shape == (3, 3, 56, 56)
+    assert batch["pixel_values"][2, 2].mean() > 0.9 and batch["pixel_values"][0, 0].mean() > 0.9  # blue last, red first
+    with torch.no_grad():
+        out = build()(**batch, node_distances=torch.zeros(2, 2, 2))
+    assert out.logits.shape[1] == ids.shape[1] + 2 * (config.tokens_per_image - 1)
+    right = TagaVLMProcessor.from_model_config(tiny_tokenizer(), config, padding_side="right")
+    assert right(["a", "abc"])["attention_mask"][0].tolist() == [1, 0, 0]
+    with pytest.raises(ValueError, match="text 0 has 2 <image> markers but 1 images"):
+        processor(["<image><image>"], [[red]])
