@@ -263,6 +263,19 @@ def _repeat_kv(states: torch.Tensor, groups: int) -> torch.Tensor:
     return states[:, :, None].expand(batch, kv_heads, groups, length, dim).reshape(batch, kv_heads * groups, length, dim)
 
 
+def _extend(base: torch.Tensor, extra: torch.Tensor | None, width: int) -> torch.Tensor:
+    """(..., D) base and (..., K) extra written into one zero-filled (..., width) tensor.
+
+    One allocation instead of pad + cat temporaries; gradients flow to both through the slice copies.
+    """
+    extended = base.new_zeros(*base.shape[:-1], width)  # (..., width)
+    head_dim = base.shape[-1]
+    extended[..., :head_dim] = base
+    if extra is not None:
+        extended[..., head_dim : head_dim + extra.shape[-1]] = extra
+    return extended
+
+
 def _resolve_causal(
     module: nn.Module,
     query: torch.Tensor,
@@ -334,10 +347,10 @@ def star_sdpa_attention_forward(
     key_one_hot = (rows.key_nodes[..., None] == node_columns).to(key.dtype) * (1.0 / scale)  # (B, L_kv, K)
     key_one_hot = key_one_hot[:, None].expand(batch, kv_heads, key_length, num_nodes)  # (B, H_kv, L_kv, K)
 
-    padding = nn.functional.pad
-    query_ext = torch.cat([query, padding(query_bias.to(query.dtype), (0, pad))], dim=-1)  # (B, H, L_q, D+K+pad)
-    key_ext = torch.cat([key, padding(key_one_hot, (0, pad))], dim=-1)  # (B, H_kv, L_kv, D+K+pad)
-    value_ext = padding(value, (0, num_nodes + pad))  # (B, H_kv, L_kv, D+K+pad)
+    width = head_dim + num_nodes + pad
+    query_ext = _extend(query, query_bias, width)  # (B, H, L_q, D+K+pad)
+    key_ext = _extend(key, key_one_hot, width)  # (B, H_kv, L_kv, D+K+pad)
+    value_ext = _extend(value, None, width)  # (B, H_kv, L_kv, D+K+pad)
 
     sdpa_kwargs = {}
     groups = num_heads // kv_heads
@@ -358,6 +371,7 @@ def star_sdpa_attention_forward(
         is_causal=causal,
         **sdpa_kwargs,
     )  # (B, H, L_q, D+K+pad)
+    del query_ext, key_ext, value_ext  # without autograd holding them, free before the output copy
     output = output[..., :head_dim]  # (B, H, L_q, D)
     return output.transpose(1, 2).contiguous(), None  # (B, L_q, H, D)
 
