@@ -1,0 +1,196 @@
+"""``tagavlm eval``: output folder, config errors naming fields, resume (including a killed subprocess)."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from harness_adapters.builtin.agents import register_agent
+from harness_adapters.builtin.baselines import ShortestAgent
+from harness_adapters.builtin.connectivity import Connectivity
+from harness_adapters.builtin.episodes import load_episodes
+from harness_adapters.builtin.evaluate import EvalConfig, read_results, run_evaluation
+from harness_adapters.builtin.metrics import DUET_KEYS, OFFICIAL_KEYS
+from harness_adapters.builtin.submission import validate_submission_file
+from harness_adapters.cli import main
+from tagavlm_plugin.config_utils import ConfigError
+from tests.adapters.builtin_world import write_world
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+KILL_AFTER_LINES = 8
+SLOW_AGENT = "slow_shortest_for_test"
+DELAY_S = 0.02
+"""Sleep per decision of the slow agent: the killed run takes seconds, not milliseconds."""
+
+
+def _slow_shortest(cfg, env):
+    """Shortest agent that sleeps ``agent_options.delay_s`` per decision (to be killed mid-run)."""
+    agent = ShortestAgent(env.shortest_paths)
+    delay = float(cfg.agent_options.get("delay_s", 0.0))
+    act = agent.act_batch
+
+    def slow_act(observations, indices=None):
+        time.sleep(delay)
+        return act(observations, indices)
+
+    agent.act_batch = slow_act
+    return agent
+
+
+register_agent(SLOW_AGENT, _slow_shortest, overwrite=True)
+
+
+@pytest.fixture()
+def world(tmp_path):
+    return write_world(tmp_path / "data", n_paths=20)
+
+
+def _eval(world, out, *extra):
+    return main(["eval", "--split", "val_tiny", "--data-dir", str(world), "--output", str(out), "--no-progress", *extra])
+
+
+def test_cli_writes_output_folder(world, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert _eval(world, out, "--agent", "shortest") == 0
+    printed = capsys.readouterr().out
+    assert "agent shortest | split val_tiny | episodes 60" in printed and "official:" in printed
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(DUET_KEYS) <= set(metrics) and tuple(metrics["official"]) == OFFICIAL_KEYS
+    assert metrics["sr"] == 100.0 and metrics["spl"] == 100.0 and metrics["official"]["spl"] == 1.0
+    lines = (out / "results.jsonl").read_text().splitlines()
+    assert len(lines) == 60
+    first = json.loads(lines[0])
+    assert {"instr_id", "trajectory", "submission", "metrics", "official"} <= set(first)
+    assert first["metrics"]["success"] == 1.0
+    conn = Connectivity(world)
+    validate_submission_file(out / "submit_val_tiny.json", load_episodes(world, "val_tiny"), conn)
+    run = json.loads((out / "run.json").read_text())
+    assert run["agent"] == "shortest" and run["split"] == "val_tiny"
+
+
+def test_split_without_ground_truth(world, tmp_path, capsys):
+    out = tmp_path / "test_run"
+    assert main(["eval", "--agent", "random", "--split", "test_tiny", "--data-dir", str(world), "--output",
+                 str(out), "--no-progress"]) == 0
+    assert "no ground truth" in capsys.readouterr().out
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics == {"agent": "random", "split": "test_tiny", "episodes": 60}
+    assert len(json.loads((out / "submit_test_tiny.json").read_text())) == 60
+
+
+def test_config_file_flags_and_set_precedence(world, tmp_path):
+    cfg_file = tmp_path / "cfg.yaml"
+    cfg_file.write_text(f"agent: stop\nsplit: val_tiny\ndata_dir: {world}\nbatch_size: 3\nmax_episodes: 5\n")
+    out = tmp_path / "prec"
+    assert main(["eval", "--config", str(cfg_file), "--agent", "random", "--set", "agent_options.max_moves=1",
+                 "--set", "batch_size=2", "--output", str(out), "--no-progress"]) == 0
+    run = json.loads((out / "run.json").read_text())
+    assert (run["agent"], run["batch_size"], run["agent_options"], run["max_episodes"]) == ("random", 2, {"max_moves": 1}, 5)
+    lines = [json.loads(l) for l in (out / "results.jsonl").read_text().splitlines()]
+    assert len(lines) == 5 and all(len(l["trajectory"]) == 2 for l in lines)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--set", "batch_sz=3"], "unknown config key batch_sz"),
+    (["--set", "batch_size=0"], "batch_size: must be >= 1"),
+    (["--set", "max_decisions=two"], "max_decisions: expected an integer"),
+    (["--set", "agent_options.speed=2", "--agent", "random"], "unknown config key agent_options.speed"),
+    (["--agent", "nope"], "agent: unknown agent 'nope'"),
+    (["--split", "val_nope"], "unknown split 'val_nope'"),
+    (["--config", "missing.yaml"], "config file not found: missing.yaml"),
+])
+def test_config_errors_name_the_field(world, tmp_path, capsys, args, message):
+    assert _eval(world, tmp_path / "err", *args) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("tagavlm eval: error:") and message in err
+
+
+def test_missing_data_dir(tmp_path, monkeypatch, capsys):
+    monkeypatch.delenv("TAGAVLM_DATA_DIR", raising=False)
+    with pytest.raises(ConfigError, match="data_dir: not set"):
+        run_evaluation(EvalConfig(output=tmp_path / "o"))
+    assert main(["eval", "--data-dir", str(tmp_path / "nowhere"), "--output", str(tmp_path / "o")]) == 2
+    assert f"data_dir: {tmp_path / 'nowhere' / 'r2r'} not found" in capsys.readouterr().err
+
+
+def test_resume_skips_finished_and_refuses_other_runs(world, tmp_path):
+    out = tmp_path / "resume"
+    first = run_evaluation(EvalConfig(agent="random", split="val_tiny", data_dir=world, output=out,
+                                      max_episodes=10, progress=False))
+    assert (first.episodes, first.newly_run) == (10, 10)
+    full = run_evaluation(EvalConfig(agent="random", split="val_tiny", data_dir=world, output=out, progress=False))
+    assert (full.episodes, full.newly_run) == (60, 50)
+    again = run_evaluation(EvalConfig(agent="random", split="val_tiny", data_dir=world, output=out, progress=False))
+    assert again.newly_run == 0 and again.metrics == full.metrics
+    ids = [json.loads(l)["instr_id"] for l in (out / "results.jsonl").read_text().splitlines()]
+    assert len(ids) == len(set(ids)) == 60
+    with pytest.raises(ConfigError, match=r"holds a different run \(agent: folder has 'random', this run has 'stop'"):
+        run_evaluation(EvalConfig(agent="stop", split="val_tiny", data_dir=world, output=out, progress=False))
+    with pytest.raises(ConfigError, match="seed: folder has 0, this run has 1"):
+        run_evaluation(EvalConfig(agent="random", split="val_tiny", data_dir=world, output=out, seed=1, progress=False))
+
+
+def test_read_results_drops_truncated_tail(tmp_path):
+    path = tmp_path / "results.jsonl"
+    path.write_text('{"instr_id": "1_0"}\n{"instr_id": "1_1"}\n{"instr_id": "1_')
+    assert list(read_results(path)) == ["1_0", "1_1"]
+    assert path.read_text() == '{"instr_id": "1_0"}\n{"instr_id": "1_1"}\n'
+    path.write_text('{"instr_id": "1_0"}\n{"instr_id": "1_1"}')  # complete record, newline lost
+    assert list(read_results(path)) == ["1_0", "1_1"] and path.read_text().endswith("}\n")
+    path.write_text('{"instr_id": "1_0"}\nnot json\n{"instr_id": "1_1"}\n')
+    with pytest.raises(ValueError, match="line 2 is not a valid result record"):
+        read_results(path)
+    path.write_text('{"instr_id": "9_9"}\n')
+    with pytest.raises(ValueError, match="instr_id '9_9' is not an episode of this split"):
+        read_results(path, {"1_0"})
+
+
+def test_kill_mid_run_then_resume(world, tmp_path):
+    """A real subprocess is SIGKILLed mid-run; the resumed run loses and duplicates nothing."""
+    out = tmp_path / "killed"
+    script = textwrap.dedent(f"""
+        import sys
+        sys.path.insert(0, {str(REPO_ROOT)!r})
+        from tests.adapters import test_builtin_eval  # registers {SLOW_AGENT}
+        from harness_adapters.cli import main
+        sys.exit(main(sys.argv[1:]))
+    """)
+    cmd = [sys.executable, "-c", script, "eval", "--agent", SLOW_AGENT, "--split", "val_tiny", "--data-dir",
+           str(world), "--output", str(out), "--no-progress", "--set", "batch_size=1",
+           "--set", f"agent_options.delay_s={DELAY_S}"]
+    proc = subprocess.Popen(cmd, cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    results = out / "results.jsonl"
+    deadline = time.monotonic() + 60
+    try:
+        while time.monotonic() < deadline:
+            if results.is_file() and results.read_text().count("\n") >= KILL_AFTER_LINES:
+                break
+            if proc.poll() is not None:
+                pytest.fail(f"eval exited early: {proc.communicate()[1].decode()[-2000:]}")
+            time.sleep(0.02)
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    finished = results.read_text().count("\n")
+    assert KILL_AFTER_LINES <= finished < 60
+    with results.open("a") as fh:  # what a kill in the middle of a write leaves behind
+        fh.write('{"instr_id": "19_2", "scan": "gr')
+    # Same run identity (agent, options); a different batch size does not change results.
+    resumed = run_evaluation(EvalConfig(agent=SLOW_AGENT, split="val_tiny", data_dir=world, output=out,
+                                        batch_size=6, agent_options={"delay_s": DELAY_S}, progress=False))
+    assert resumed.newly_run == 60 - finished
+    lines = [json.loads(l) for l in results.read_text().splitlines()]
+    ids = [l["instr_id"] for l in lines]
+    assert len(ids) == len(set(ids)) == 60
+    reference = run_evaluation(EvalConfig(agent="shortest", split="val_tiny", data_dir=world,
+                                          output=tmp_path / "reference", progress=False))
+    assert {k: v for k, v in resumed.metrics.items() if k != "agent"} == \
+           {k: v for k, v in reference.metrics.items() if k != "agent"}
