@@ -34,8 +34,8 @@ VIEWPOINT_SPACING_M = 2.2
 """Target spacing of the viewpoint grid inside a room (Matterport sweeps are ~2 m apart)."""
 VIEWPOINT_JITTER_M = 0.3
 """Uniform jitter of viewpoint positions; it also breaks ties between equal-length paths."""
-VIEWPOINT_WALL_MARGIN_M = 0.6
-"""Viewpoints keep at least this distance from the walls."""
+VIEWPOINT_WALL_MARGIN_M = 1.0
+"""Viewpoints keep at least this distance from the walls (closer, a view shows nothing but wall)."""
 MAX_VIEWPOINTS_PER_AXIS = 3
 """Cap of the per-room viewpoint grid along x and y."""
 DIAGONAL_EDGE_MAX_M = 3.6
@@ -46,7 +46,9 @@ LANDMARK_CLEARANCE_M = 0.6
 """Minimum free distance between a landmark and any viewpoint (so no camera is inside an object)."""
 DOOR_CLEARANCE_M = 1.3
 """Landmarks keep this distance from door centres so doorways stay visible and passable."""
-PLACEMENT_TRIES = 40
+EXCLUDED_SPACING_M = 0.9
+"""Minimum distance from an excluded sweep to any other viewpoint."""
+PLACEMENT_TRIES = 200
 """Attempts to place one landmark or excluded viewpoint before giving up on it."""
 
 ROOM_STYLES: dict[str, tuple[tuple[int, int, int], tuple[int, int, int]]] = {
@@ -387,11 +389,11 @@ def generate_house(rng: np.random.Generator, scan: str, *, n_rooms: int, grid: t
     # Excluded sweeps (MatterSim's included=false) share edges with their room, so a harness that
     # forgets the "j.included" half of the edge rule would walk into them.
     for _ in range(excluded_viewpoints):
-        room = rooms[int(rng.integers(len(rooms)))]
         for _try in range(PLACEMENT_TRIES):
+            room = rooms[int(rng.integers(len(rooms)))]
             x = round(float(rng.uniform(room.x0 + VIEWPOINT_WALL_MARGIN_M, room.x1 - VIEWPOINT_WALL_MARGIN_M)), 4)
             y = round(float(rng.uniform(room.y0 + VIEWPOINT_WALL_MARGIN_M, room.y1 - VIEWPOINT_WALL_MARGIN_M)), 4)
-            if all(math.hypot(x - px, y - py) > LANDMARK_CLEARANCE_M * 2 for px, py in points):
+            if all(math.hypot(x - px, y - py) > EXCLUDED_SPACING_M for px, py in points):
                 index = len(viewpoints)
                 viewpoints.append(Viewpoint(index, viewpoint_id(scan, index, id_salt), room.index, x, y, included=False))
                 for vp in viewpoints[:-1]:
@@ -399,6 +401,8 @@ def generate_house(rng: np.random.Generator, scan: str, *, n_rooms: int, grid: t
                         edges.add((vp.index, index))
                 points.append((x, y))
                 break
+        else:
+            raise RuntimeError(f"house {scan}: no room has space for an excluded viewpoint; lower excluded_viewpoints")
 
     landmarks = _place_landmarks(rng, rooms, doors, points, landmarks_per_room)
     house = House(scan=scan, rooms=rooms, doors=doors, landmarks=landmarks, viewpoints=viewpoints, edges=edges)

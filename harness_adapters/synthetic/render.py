@@ -52,6 +52,10 @@ MIN_SHADE = 0.5
 """Darkest shading factor."""
 Y_WALL_SHADE = 0.85
 """Walls of constant y are drawn darker than walls of constant x so corners show."""
+BASEBOARD_M = 0.12
+"""Walls get a darker skirting board up to this height: a horizontal cue for height and distance."""
+BASEBOARD_SHADE = 0.6
+"""Brightness factor of the skirting board."""
 FLOOR_RASTER_M = 0.05
 """Cell size of the raster that maps a floor point to its room (cheaper than testing rectangles)."""
 EPS = 1e-9
@@ -225,7 +229,10 @@ def cast(scene: _Scene, origin: tuple[float, float], headings: np.ndarray, tan_p
     hit_surface = np.take_along_axis(order, first, axis=1)  # (C, P) surface ids
     hit_t = np.take_along_axis(t_k, first, axis=1)  # (C, P)
     surface_rgb = rgb_all[hit_surface]  # (C, P, 3)
-    surface_rgb = np.where(shaded_all[hit_surface][..., None], surface_rgb * _shade(hit_t)[..., None], surface_rgb)
+    hit_z = np.take_along_axis(z, first[:, None, :], axis=1)[:, 0, :]  # (C, P) height on the surface
+    is_wall = shaded_all[hit_surface]  # (C, P) walls, jambs and lintels (landmarks are flat colour)
+    wall_shade = _shade(hit_t) * np.where(hit_z < BASEBOARD_M, BASEBOARD_SHADE, 1.0)  # (C, P)
+    surface_rgb = np.where(is_wall[..., None], surface_rgb * wall_shade[..., None], surface_rgb)
 
     # floor (looking down) or ceiling (looking up) where no surface covers the pixel
     down = tan_pitch < 0  # (C, P)
