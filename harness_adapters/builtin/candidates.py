@@ -137,6 +137,18 @@ def navigable_locations(scan_graph: ScanGraph, viewpoint: str, heading: float, e
     return out
 
 
+def navigable_locations_at_view(scan_graph: ScanGraph, viewpoint: str, view_index: int) -> list[Location]:
+    """:func:`navigable_locations` at discrete view ``view_index``, cached (the simulator's hot path)."""
+    _check_view_index(view_index)
+    cache = scan_graph.__dict__.setdefault("_navigable_cache", {})
+    key = (viewpoint, view_index)
+    locations = cache.get(key)
+    if locations is None:
+        locations = cache[key] = tuple(
+            navigable_locations(scan_graph, viewpoint, view_heading(view_index), view_elevation(view_index)))
+    return list(locations)
+
+
 @dataclass(frozen=True)
 class _CandidateBase:
     """The view-independent part of a candidate: which view sees it best, at which rank."""

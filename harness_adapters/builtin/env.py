@@ -20,7 +20,7 @@ from pathlib import Path
 
 from tagavlm_plugin.constants import HORIZON_ROW, NUM_VIEWS, VIEW_STEP_RAD, VIEWS_PER_ROW
 
-from .candidates import Location, make_candidates, navigable_locations, view_elevation, view_heading
+from .candidates import Location, make_candidates, navigable_locations_at_view, view_elevation, view_heading
 from .connectivity import Connectivity
 from .episodes import load_episodes, snap_heading
 from .metrics import aggregate, episode_metrics
@@ -100,7 +100,7 @@ class Sim:
         self._require_episode()
         graph = self.connectivity.graph(self._scan)
         heading, elevation = view_heading(self._view_index), view_elevation(self._view_index)
-        locations = navigable_locations(graph, self._viewpoint, heading, elevation)
+        locations = navigable_locations_at_view(graph, self._viewpoint, self._view_index)
         return [SimState(self._scan, locations[0], self._view_index, heading, elevation, locations, self._step)]
 
     @property

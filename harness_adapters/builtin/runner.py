@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from tagavlm_plugin.agent_api import PRIVILEGED_KEYS, Action, NavAgent
 from tagavlm_plugin.constants import MAX_DECISIONS
 
-from .candidates import view_toward
+from .candidates import view_elevation, view_heading, view_toward
 from .env import R2RBatchEnv
 from .episodes import to_agent_episode
 
@@ -62,10 +62,10 @@ def _execute(env: R2RBatchEnv, i: int, action: Action, result: EpisodeResult) ->
                 f"episode {result.instr_id}: action path {action.path} hop {here} -> {hop} is not an edge of the "
                 f"navigation graph of scan {graph.scan}"
             )
-        env.teleport(i, hop, view_toward(graph, here, hop))
-        state = sim.getState()[0]
+        view_index = view_toward(graph, here, hop)
+        env.teleport(i, hop, view_index)
         walked.append(hop)
-        result.submission.append([hop, state.heading, state.elevation])
+        result.submission.append([hop, view_heading(view_index), view_elevation(view_index)])
     result.trajectory.append(walked)
 
 
