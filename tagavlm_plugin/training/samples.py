@@ -126,17 +126,23 @@ def read_manifest(folder: str | os.PathLike) -> dict[str, Any]:
     return manifest
 
 
-def line_offsets(path: str | os.PathLike) -> list[int]:
-    """Byte offset of every complete line (random access without holding the file in memory)."""
+def line_spans(path: str | os.PathLike) -> tuple["np.ndarray", "np.ndarray"]:
+    """``(offsets, lengths)`` int64 arrays of every complete line, for random access by
+    ``os.pread`` (thread-safe, nothing held in memory but two integers per sample)."""
+    import numpy as np
+
     offsets: list[int] = []
+    lengths: list[int] = []
     pos = 0
     with open(path, "rb") as fh:
         for line in fh:
             if not line.endswith(b"\n"):
                 break  # a partial last line (interrupted build) is not a sample
-            offsets.append(pos)
+            if line.strip():
+                offsets.append(pos)
+                lengths.append(len(line))
             pos += len(line)
-    return offsets
+    return np.asarray(offsets, dtype=np.int64), np.asarray(lengths, dtype=np.int64)
 
 
 def iter_samples(path: str | os.PathLike) -> Iterator[SapSample]:
