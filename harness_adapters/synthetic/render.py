@@ -228,11 +228,7 @@ def cast(scene: _Scene, origin: tuple[float, float], headings: np.ndarray, tan_p
     first = covers.argmax(1)  # (C, P) index into K of the nearest covering surface
     hit_surface = np.take_along_axis(order, first, axis=1)  # (C, P) surface ids
     hit_t = np.take_along_axis(t_k, first, axis=1)  # (C, P)
-    surface_rgb = rgb_all[hit_surface]  # (C, P, 3)
     hit_z = np.take_along_axis(z, first[:, None, :], axis=1)[:, 0, :]  # (C, P) height on the surface
-    is_wall = shaded_all[hit_surface]  # (C, P) walls, jambs and lintels (landmarks are flat colour)
-    wall_shade = _shade(hit_t) * np.where(hit_z < BASEBOARD_M, BASEBOARD_SHADE, 1.0)  # (C, P)
-    surface_rgb = np.where(is_wall[..., None], surface_rgb * wall_shade[..., None], surface_rgb)
 
     # floor (looking down) or ceiling (looking up) where no surface covers the pixel
     down = tan_pitch < 0  # (C, P)
@@ -242,13 +238,20 @@ def cast(scene: _Scene, origin: tuple[float, float], headings: np.ndarray, tan_p
     gx, gy = scene.floor_raster.shape
     ix = np.clip(((fx - scene.floor_origin[0]) / FLOOR_RASTER_M).astype(np.intp), 0, gx - 1)  # (C, P)
     iy = np.clip(((fy - scene.floor_origin[1]) / FLOOR_RASTER_M).astype(np.intp), 0, gy - 1)
-    floor_rgb = scene.floor_rgb[scene.floor_raster[ix, iy]]  # (C, P, 3)
     tile = ((np.floor(fx / FLOOR_TILE_M) + np.floor(fy / FLOOR_TILE_M)) % 2) * 2 - 1  # (C, P) in {-1, 1}
-    floor_rgb = floor_rgb * (1.0 + FLOOR_TILE_CONTRAST * tile)[..., None] * _shade(t_floor)[..., None]
-    t_ceiling = np.where(~down, (WALL_HEIGHT_M - CAMERA_HEIGHT_M) / np.maximum(tan_pitch, EPS), 0.0)
-    ceiling_rgb = np.asarray(CEILING_RGB, float) * _shade(t_ceiling)[..., None]  # (C, P, 3)
-    background = np.where(down[..., None], floor_rgb, ceiling_rgb)
-    return np.where(hit_any[..., None], surface_rgb, background)  # (C, P, 3)
+    t_ceiling = np.where(down, 0.0, (WALL_HEIGHT_M - CAMERA_HEIGHT_M) / np.maximum(tan_pitch, EPS))  # (C, P)
+
+    # One palette (surfaces, room floors, ceiling) and one brightness per pixel: the (C, P, 3)
+    # colour array is built once at the end, the costly part of the per-pixel stage otherwise.
+    n_surf = len(rgb_all)
+    palette = np.concatenate([rgb_all, scene.floor_rgb, np.asarray([CEILING_RGB], float)])  # (M + R + 2, 3)
+    background = np.where(down, n_surf + scene.floor_raster[ix, iy], len(palette) - 1)  # (C, P)
+    index = np.where(hit_any, hit_surface, background)  # (C, P)
+    wall_shade = _shade(hit_t) * np.where(hit_z < BASEBOARD_M, BASEBOARD_SHADE, 1.0)  # (C, P)
+    surface_shade = np.where(shaded_all[hit_surface], wall_shade, 1.0)  # landmarks are flat colour
+    background_shade = np.where(down, (1.0 + FLOOR_TILE_CONTRAST * tile) * _shade(t_floor), _shade(t_ceiling))
+    brightness = np.where(hit_any, surface_shade, background_shade)  # (C, P)
+    return palette[index] * brightness[..., None]  # (C, P, 3)
 
 
 def _to_uint8(rgb: np.ndarray) -> np.ndarray:
