@@ -194,3 +194,13 @@ def test_kill_mid_run_then_resume(world, tmp_path):
                                           output=tmp_path / "reference", progress=False))
     assert {k: v for k, v in resumed.metrics.items() if k != "agent"} == \
            {k: v for k, v in reference.metrics.items() if k != "agent"}
+
+
+@pytest.mark.parametrize("path", sorted((REPO_ROOT / "eval_configs").glob("baseline_*.yaml")), ids=lambda p: p.name)
+def test_shipped_baseline_configs_load_and_name_their_command(path):
+    from tagavlm_plugin.config_utils import load_config
+
+    first = path.read_text().splitlines()[0]
+    assert first.startswith("# tagavlm eval --config ") and f"eval_configs/{path.name}" in first
+    cfg = load_config(EvalConfig, path)
+    assert cfg.agent in {"shortest", "random", "stop"} and cfg.split in {"val_seen", "val_unseen"}
