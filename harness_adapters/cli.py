@@ -16,6 +16,7 @@ from tagavlm_plugin.config_utils import ConfigError
 SUBCOMMANDS = (
     "harness_adapters.builtin.evaluate:add_parser",  # eval
     "harness_adapters.cli_list_adapters:add_list_adapters_command",  # list-adapters
+    "harness_adapters.cli_convert:add_convert_command",  # convert
 )
 EXIT_USAGE = 2
 """Exit status for a bad config, flag or file (argparse's convention)."""
