@@ -381,15 +381,20 @@ def read_results(results_path: str | Path) -> list[dict]:
 
 
 def _annotation_index(data_dir: Path, split: str | None) -> dict[str, dict]:
-    """path_id (as str) -> R2R annotation item, from one split or from every R2R_*.json."""
-    r2r = data_dir / "r2r"
-    files = [r2r / f"R2R_{split}.json"] if split else sorted(r2r.glob("R2R_*.json"))
-    files = [f for f in files if not f.name.endswith("_enc.json")]
-    if not files or not all(f.is_file() for f in files):
-        raise FileNotFoundError(f"no R2R annotation file for split {split or '*'} under {r2r}")
+    """path_id (as str) -> R2R annotation item, from one split or from every split of ``data_dir``."""
+    from harness_adapters.builtin.episodes import available_splits, r2r_dir, split_file
+
+    splits = [split] if split else available_splits(data_dir)
+    if not splits:
+        raise FileNotFoundError(f"no R2R annotation files (R2R_*.json) under {r2r_dir(data_dir)}")
     index: dict[str, dict] = {}
-    for f in files:
-        for item in json.loads(f.read_text(encoding="utf-8")):
+    for name in splits:
+        path = split_file(data_dir, name)
+        try:
+            items = json.loads(path.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}: not valid JSON: {exc}") from None
+        for item in items:
             index.setdefault(str(item["path_id"]), item)
     return index
 
