@@ -15,7 +15,7 @@ Every path is the unique shortest path between its ends (so the ``shortest`` age
 and has ``WorldConfig.path_nodes`` nodes, like R2R's 4–7. The whole world is a pure function of
 ``WorldConfig`` (one seed): the same config writes byte-identical files.
 
-    python -m harness_adapters.synthetic.world /tmp/world --houses 12
+    python -m harness_adapters.synthetic /tmp/world --houses 12
 """
 from __future__ import annotations
 
@@ -349,7 +349,8 @@ def house_records(out_dir: str | os.PathLike) -> dict[str, dict]:
     return json.loads(meta_path.read_text(encoding="utf-8"))["houses"]
 
 
-def _main(argv: Iterable[str] | None = None) -> None:
+def main(argv: Iterable[str] | None = None) -> None:
+    """Command line entry (``python -m harness_adapters.synthetic``)."""
     parser = argparse.ArgumentParser(description="Generate the synthetic R2R-format house world.")
     parser.add_argument("out_dir")
     parser.add_argument("--seed", type=int, default=0)
@@ -359,7 +360,3 @@ def _main(argv: Iterable[str] | None = None) -> None:
     cfg = WorldConfig(seed=args.seed, seen_houses=max(1, args.houses - unseen), unseen_houses=unseen)
     info = generate_world(args.out_dir, cfg)
     print(f"wrote {info.num_viewpoints} viewpoints, paths {info.num_paths} to {info.root}")
-
-
-if __name__ == "__main__":
-    _main()
