@@ -207,11 +207,11 @@ class R2RBatchEnv:
             "candidate": make_candidates(graph, state.location.viewpointId, state.viewIndex),
             "navigableLocations": state.navigableLocations,
             "instruction": item["instruction"],
+            # Token ids from DUET's R2R_{split}_enc.json; None when the split has no encodings.
+            "instr_encoding": item.get("instr_encoding"),
             "gt_path": item["path"],
             "path_id": item["path_id"],
         }
-        if "instr_encoding" in item:
-            obs["instr_encoding"] = item["instr_encoding"]
         if item["instr_id"] in self.gt_trajs:
             # Geodesic distance to the goal; privileged, as in DUET.
             obs["distance"] = graph.distance(state.location.viewpointId, item["path"][-1])

@@ -18,7 +18,7 @@ from tests.adapters.builtin_world import write_world
 
 DEG = math.pi / 180.0
 DUET_OBS_KEYS = {"instr_id", "scan", "viewpoint", "viewIndex", "position", "heading", "elevation", "candidate",
-                 "navigableLocations", "instruction", "gt_path", "distance", "path_id"}
+                 "navigableLocations", "instruction", "instr_encoding", "gt_path", "distance", "path_id"}
 
 
 @pytest.fixture()
@@ -31,7 +31,7 @@ def test_observation_has_duet_keys(world):
     obs = env.reset()
     assert len(obs) == 3 and [o["instr_id"] for o in obs] == ["0_0", "0_1", "0_2"]
     o = obs[0]
-    assert set(o) == DUET_OBS_KEYS
+    assert set(o) == DUET_OBS_KEYS and o["instr_encoding"] is None  # no _enc.json in the tiny world
     assert o["viewpoint"] == env.batch[0]["path"][0] == env.env.sims[0].getState()[0].location.viewpointId
     assert o["viewIndex"] // 12 == 1 and o["elevation"] == 0.0
     assert o["heading"] == pytest.approx((o["viewIndex"] % 12) * 30 * DEG)
