@@ -341,6 +341,31 @@ def ensure_world(out_dir: str | os.PathLike, cfg: WorldConfig | None = None) -> 
     return generate_world(out_dir, cfg)
 
 
+def export_hdf5_views(out_dir: str | os.PathLike, h5_path: str | os.PathLike) -> Path:
+    """Write the world's views in the TagaVLM authors' HDF5 layout and return its path.
+
+    One ``uint8 (36, H, W, 3)`` dataset per ``"{scan}_{vp}"``, stored BGR like theirs, so the
+    ``hdf5`` image store (and a checkpoint's ``bgr-as-stored`` channel order) can be exercised on
+    the synthetic world. ``h5py`` is imported here, it is an optional dependency.
+    """
+    import h5py
+
+    from tagavlm_plugin.image_stores import ViewFolderStore
+
+    info = load_world(out_dir)
+    views = ViewFolderStore(info.images_dir, ext=info.image_ext)
+    target = Path(h5_path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with h5py.File(target, "w") as fh:
+        for scan in sorted(set(info.scans["train"]) | set(info.scans["val_unseen"])):
+            entries = json.loads((info.connectivity_dir / f"{scan}_connectivity.json").read_text(encoding="utf-8"))
+            for entry in entries:
+                vp = entry["image_id"]
+                rgb = np.stack([np.asarray(views.view(scan, vp, ix)) for ix in range(NUM_VIEWS)])  # (36, H, W, 3)
+                fh.create_dataset(f"{scan}_{vp}", data=rgb[..., ::-1])  # RGB -> BGR as stored by the authors
+    return target
+
+
 def house_records(out_dir: str | os.PathLike) -> dict[str, dict]:
     """Floor plans per scan from ``world.json`` (rooms, doors, landmarks, viewpoints)."""
     meta_path = Path(out_dir) / "world.json"

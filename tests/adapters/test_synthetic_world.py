@@ -21,6 +21,7 @@ from harness_adapters.synthetic import (
     WorldConfig,
     build_house,
     ensure_world,
+    export_hdf5_views,
     generate_world,
     house_records,
     load_world,
@@ -28,7 +29,7 @@ from harness_adapters.synthetic import (
 from harness_adapters.synthetic.layout import COLOURS, ROOM_STYLES
 from harness_adapters.synthetic.render import build_scene, render_views
 from tagavlm_plugin.constants import HORIZON_ROW, NUM_VIEWS, VIEW_STEP_RAD, VIEWS_PER_ROW
-from tagavlm_plugin.image_stores import open_image_store
+from tagavlm_plugin.image_stores import HDF5ViewStore, ViewFolderStore, open_image_store
 from tests.adapters.test_builtin_candidates import _check_invariants
 
 SMALL = WorldConfig(
@@ -233,3 +234,16 @@ def test_config_validation_and_cache(tmp_path):
     with pytest.raises(FileNotFoundError, match="no synthetic world"):
         load_world(tmp_path / "nothing")
     assert Image.open(next((tmp_path / "w" / "images").glob("*/*/0.png"))).size == (8, 6)
+
+
+def test_hdf5_export_matches_the_view_folder(world, tmp_path):
+    pytest.importorskip("h5py")
+    path = export_hdf5_views(world.root, tmp_path / "views.hdf5")
+    folder = ViewFolderStore(world.images_dir, ext=world.image_ext)
+    rgb, bgr = HDF5ViewStore(path), HDF5ViewStore(path, channel_order="bgr-as-stored")
+    scan = world.scans["val_unseen"][0]
+    vp = Connectivity(world.root).graph(scan).viewpoints[0]
+    for ix in (0, 17, 35):
+        expected = np.asarray(folder.view(scan, vp, ix))
+        assert np.array_equal(np.asarray(rgb.view(scan, vp, ix)), expected)
+        assert np.array_equal(np.asarray(bgr.view(scan, vp, ix)), expected[..., ::-1])
