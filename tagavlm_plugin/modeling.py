@@ -31,6 +31,7 @@ from transformers import (
     Qwen2Model,
     SiglipVisionModel,
 )
+from transformers import initialization as hf_init
 from transformers.activations import ACT2FN
 from transformers.cache_utils import Cache
 from transformers.modeling_outputs import BaseModelOutputWithPast, CausalLMOutputWithPast
@@ -149,9 +150,9 @@ class TagaVLMPreTrainedModel(PreTrainedModel):
 
     def _init_weights(self, module: nn.Module) -> None:
         super()._init_weights(module)
-        if isinstance(module, TagaVLMModel):
+        if isinstance(module, TagaVLMModel) and module.image_newline is not None:
             embed_std = 1 / math.sqrt(self.config.text_config.hidden_size)
-            nn.init.normal_(module.image_newline, mean=0.0, std=embed_std)
+            hf_init.normal_(module.image_newline, mean=0.0, std=embed_std)  # skips loaded tensors
 
     def initialize_weights(self) -> None:
         # The language model is a nested PreTrainedModel whose generic init would draw STAR weights from
@@ -341,6 +342,13 @@ class TagaVLMModel(TagaVLMPreTrainedModel):
                     f"{self.config.text_config.hidden_size}), got {tuple(image_features.shape)}"
                 )
             self._check_counts(input_ids, image_features.shape[0], node_distances)
+            most_images = int((input_ids == self.config.image_token_id).sum(-1).max())
+            if self.config.star_enabled and node_distances is None and most_images > 1:
+                # Without distances STAR would silently do nothing: the model would not be TagaVLM.
+                raise ValueError(
+                    f"a row holds {most_images} node images but node_distances is None; STAR-Att needs the "
+                    "(B, K, K) node distance matrix (pass zeros for images without a spatial relation)"
+                )
             expanded = self.expand_inputs(input_ids, image_features, attention_mask, labels)
             inputs_embeds, attention_mask, node_index, labels = (
                 expanded.inputs_embeds,

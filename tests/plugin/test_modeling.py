@@ -215,6 +215,13 @@ def test_nonzero_star_changes_logits_only_with_two_distant_nodes():
     assert (star_logits(base, two_images, 2, apart) - star_logits(star, two_images, 2, apart)).abs().max() > 1e-3
 
 
+def test_without_image_newline_and_with_average_pooling():
+    model = build(use_image_newline=False, pool_mode="average")
+    assert model.model.image_newline is None
+    features = model.encode_images(torch.randn(2, 3, 56, 56))
+    assert features.shape == (2, 2 * 2, 64) == (2, model.config.tokens_per_image, 64)
+
+
 def test_star_disabled_has_no_star_parameters_and_plain_sdpa():
     model = build(star_enabled=False)
     assert not any("star_proj" in key for key in model.state_dict())
@@ -251,6 +258,10 @@ def test_zero_and_normal_star_init():
             r"image_features must be \(N, 10, 64\)",
         ),
         ({"input_ids": torch.tensor([[5, 6]]), "node_distances": torch.zeros(1, 1, 1)}, "no image placeholders"),
+        (
+            {"input_ids": torch.tensor([[5, IMG, IMG]]), "pixel_values": torch.randn(2, 3, 56, 56)},
+            "holds 2 node images but node_distances is None",
+        ),
     ],
 )
 def test_count_mismatches_raise(kwargs, message):
