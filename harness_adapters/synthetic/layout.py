@@ -210,7 +210,7 @@ class House:
         for vp in self.viewpoints:
             if vp.included:
                 graph.add_node(vp.image_id, position=(vp.x, vp.y, CAMERA_HEIGHT_M))
-        for i, j in self.edges:
+        for i, j in sorted(self.edges):  # sorted: adjacency order must not depend on set internals
             a, b = self.viewpoints[i], self.viewpoints[j]
             if a.included and b.included:
                 graph.add_edge(a.image_id, b.image_id, weight=math.hypot(a.x - b.x, a.y - b.y))

@@ -6,6 +6,9 @@ import hashlib
 import io
 import json
 import math
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import networkx as nx
@@ -28,6 +31,7 @@ from harness_adapters.synthetic import (
 )
 from harness_adapters.synthetic.layout import COLOURS, ROOM_STYLES
 from harness_adapters.synthetic.render import build_scene, render_views
+from tagavlm_plugin.config_utils import ConfigError, from_dict
 from tagavlm_plugin.constants import HORIZON_ROW, NUM_VIEWS, VIEW_STEP_RAD, VIEWS_PER_ROW
 from tagavlm_plugin.image_stores import HDF5ViewStore, ViewFolderStore, open_image_store
 from tests.adapters.test_builtin_candidates import _check_invariants
@@ -140,6 +144,13 @@ def test_world_is_deterministic_for_a_seed(world, tmp_path):
     again = generate_world(tmp_path / "again", SMALL)
     patterns = ("connectivity/*", "r2r/*", "images/**/*.png", "images/**/*.jpg")
     assert _tree_hash(world.root, patterns) == _tree_hash(again.root, patterns)
+    # a fresh interpreter with another hash seed writes the same graphs and annotations
+    script = ("import sys; from harness_adapters.synthetic import WorldConfig, RenderConfig, generate_world; "
+              f"generate_world(sys.argv[1], {SMALL!r}, images=False)")
+    env = {**os.environ, "PYTHONHASHSEED": "12345"}
+    subprocess.run([sys.executable, "-c", script, str(tmp_path / "fresh")], check=True, env=env,
+                   cwd=Path(__file__).resolve().parents[2])
+    assert _tree_hash(world.root, ("connectivity/*", "r2r/*")) == _tree_hash(tmp_path / "fresh", ("connectivity/*", "r2r/*"))
     other = generate_world(tmp_path / "other", WorldConfig(**{**SMALL.__dict__, "seed": 8}), images=False)
     assert _tree_hash(world.root, ("r2r/*",)) != _tree_hash(other.root, ("r2r/*",))
 
@@ -222,6 +233,10 @@ def test_config_validation_and_cache(tmp_path):
         WorldConfig(image_ext="gif")
     with pytest.raises(ValueError, match="room_size_m"):
         WorldConfig(room_size_m=(2.0, 4.0))
+    loaded = from_dict(WorldConfig, {"seed": 5, "grid": [2, 4], "render": {"view_width": 16}}, "world")
+    assert loaded.grid == (2, 4) and loaded.render.view_width == 16
+    with pytest.raises(ConfigError, match="world.render.*vfov"):
+        from_dict(WorldConfig, {"render": {"vfov": 60}}, "world")
     tiny = WorldConfig(seed=3, seen_houses=1, unseen_houses=1, train_paths_per_house=2, val_paths_per_house=1,
                        render=RenderConfig(view_width=8, view_height=6, pano_width=16, pano_height=6))
     first = ensure_world(tmp_path / "w", tiny)
