@@ -38,15 +38,6 @@ CANDIDATE_KEYS = ("viewpointId", "pointId", "idx", "heading", "elevation", "scan
 """Keys of a candidate dict (DUET's minus ``feature``, MapGPT's minus ``image``)."""
 
 
-def wrap_angle(angle: float) -> float:
-    """Wrap to (-pi, pi], as MatterSim normalises ``rel_heading``."""
-    while angle > math.pi:
-        angle -= TWO_PI
-    while angle <= -math.pi:
-        angle += TWO_PI
-    return angle
-
-
 def view_heading(view_index: int) -> float:
     """Camera heading of discrete view ``view_index`` (``col * 30 deg``)."""
     return (view_index % VIEWS_PER_ROW) * VIEW_STEP_RAD
@@ -113,7 +104,7 @@ def _neighbourhood(scan_graph: ScanGraph, viewpoint: str) -> _Neighbourhood:
 
 
 def _wrap_array(angles: np.ndarray) -> np.ndarray:
-    """Vectorised :func:`wrap_angle` (to (-pi, pi])."""
+    """Wrap to (-pi, pi], as MatterSim normalises ``rel_heading``."""
     wrapped = np.mod(angles + math.pi, TWO_PI) - math.pi  # [-pi, pi)
     return np.where(wrapped <= -math.pi, wrapped + TWO_PI, wrapped)
 

@@ -110,17 +110,23 @@ def read_scan_list(data_dir: str | Path) -> list[str]:
     return [line.strip() for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]
 
 
-def load_scan_graph(data_dir: str | Path, scan: str) -> ScanGraph:
-    """Read ``{data_dir}/connectivity/{scan}_connectivity.json`` into a :class:`ScanGraph`."""
-    path = connectivity_dir(data_dir) / f"{scan}{CONNECTIVITY_SUFFIX}"
-    if not path.is_file():
-        raise FileNotFoundError(f"connectivity file for scan {scan!r} not found: {path}")
+def read_json_list(path: Path, what: str) -> list:
+    """A JSON file whose top level must be a list; errors name the file."""
     try:
         items = json.loads(path.read_text(encoding="utf-8"))
     except json.JSONDecodeError as exc:
         raise ValueError(f"{path}: not valid JSON: {exc}") from None
     if not isinstance(items, list):
-        raise ValueError(f"{path}: expected a list of viewpoints, got {type(items).__name__}")
+        raise ValueError(f"{path}: expected a list of {what}, got {type(items).__name__}")
+    return items
+
+
+def load_scan_graph(data_dir: str | Path, scan: str) -> ScanGraph:
+    """Read ``{data_dir}/connectivity/{scan}_connectivity.json`` into a :class:`ScanGraph`."""
+    path = connectivity_dir(data_dir) / f"{scan}{CONNECTIVITY_SUFFIX}"
+    if not path.is_file():
+        raise FileNotFoundError(f"connectivity file for scan {scan!r} not found: {path}")
+    items = read_json_list(path, "viewpoints")
     for k, item in enumerate(items):
         for key in ("image_id", "pose", "included", "unobstructed"):
             if key not in item:

@@ -12,20 +12,18 @@ heading, which is what they actually face.
 """
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
 from tagavlm_plugin.agent_api import Episode
 from tagavlm_plugin.constants import VIEW_STEP_RAD, VIEWS_PER_ROW
 
-from .connectivity import Connectivity
+from .connectivity import Connectivity, read_json_list
 
 R2R_DIRNAME = "r2r"
 R2R_FILE = "R2R_{split}.json"
 R2R_ENC_FILE = "R2R_{split}_enc.json"
 REQUIRED_ITEM_KEYS = ("scan", "path_id", "path", "heading", "instructions")
-TWO_PI = 2.0 * math.pi
 
 
 def snap_heading(heading: float) -> tuple[float, int]:
@@ -76,12 +74,7 @@ def load_episodes(data_dir: str | Path, split: str, connectivity: Connectivity |
     ValueError naming the file, the ``path_id`` and the value.
     """
     path = split_file(data_dir, split)
-    try:
-        items = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON: {exc}") from None
-    if not isinstance(items, list):
-        raise ValueError(f"{path}: expected a list of paths, got {type(items).__name__}")
+    items = read_json_list(path, "paths")
     episodes: list[dict] = []
     for n, item in enumerate(items):
         where = f"{path}: item #{n}"
