@@ -257,12 +257,24 @@ def build_house(cfg: WorldConfig, index: int) -> tuple[House, np.random.Generato
     return house, rng
 
 
-def generate_world(out_dir: str | os.PathLike, cfg: WorldConfig | None = None, *, images: bool = True) -> WorldInfo:
+def _render_house(job: tuple[WorldConfig, int, str]) -> None:
+    """Worker entry: rebuild house ``index`` from the config (cheap, deterministic) and render it."""
+    cfg, index, images_dir = job
+    house, _ = build_house(cfg, index)
+    _write_images(house, Path(images_dir), cfg)
+
+
+def generate_world(out_dir: str | os.PathLike, cfg: WorldConfig | None = None, *, images: bool = True,
+                   workers: int = 1) -> WorldInfo:
     """Write the world described by ``cfg`` under ``out_dir`` (see the module docstring).
 
     ``images=False`` skips rendering (connectivity and annotations only, for fast graph tests).
+    ``workers > 1`` renders houses in that many processes; the files are the same either way,
+    because every house is a function of ``(seed, index)`` alone.
     """
     cfg = cfg or WorldConfig()
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
     root = Path(out_dir)
     conn_dir, r2r_dir, images_dir = root / "connectivity", root / "r2r", root / "images"
     for d in (conn_dir, r2r_dir, images_dir):
@@ -297,8 +309,17 @@ def generate_world(out_dir: str | os.PathLike, cfg: WorldConfig | None = None, *
                     "instructions": path_instructions(house, path, rng, INSTRUCTIONS_PER_PATH),
                 })
                 path_id += 1
-        if images:
-            _write_images(house, images_dir, cfg)
+
+    if images:
+        jobs = [(cfg, index, str(images_dir)) for index in range(cfg.seen_houses + cfg.unseen_houses)]
+        if workers > 1:
+            from concurrent.futures import ProcessPoolExecutor
+
+            with ProcessPoolExecutor(max_workers=workers) as pool:
+                list(pool.map(_render_house, jobs))
+        else:
+            for job in jobs:
+                _render_house(job)
 
     all_scans = [s for split in ("train", "val_unseen") for s in scans[split]]
     (conn_dir / "scans.txt").write_text("".join(f"{s}\n" for s in all_scans), encoding="utf-8")
@@ -329,7 +350,7 @@ def load_world(out_dir: str | os.PathLike) -> WorldInfo:
     )
 
 
-def ensure_world(out_dir: str | os.PathLike, cfg: WorldConfig | None = None) -> WorldInfo:
+def ensure_world(out_dir: str | os.PathLike, cfg: WorldConfig | None = None, workers: int = 1) -> WorldInfo:
     """Reuse the world in ``out_dir`` when it was generated (with images) from the same config,
     else generate it; the demo calls this so a second run skips generation."""
     cfg = cfg or WorldConfig()
@@ -338,7 +359,7 @@ def ensure_world(out_dir: str | os.PathLike, cfg: WorldConfig | None = None) -> 
         meta = json.loads(meta_path.read_text(encoding="utf-8"))
         if meta.get("fingerprint") == cfg.fingerprint() and meta.get("images"):
             return load_world(out_dir)
-    return generate_world(out_dir, cfg)
+    return generate_world(out_dir, cfg, workers=workers)
 
 
 def export_hdf5_views(out_dir: str | os.PathLike, h5_path: str | os.PathLike) -> Path:
@@ -380,8 +401,9 @@ def main(argv: Iterable[str] | None = None) -> None:
     parser.add_argument("out_dir")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--houses", type=int, default=12, help="total houses (a third unseen)")
+    parser.add_argument("--workers", type=int, default=1, help="rendering processes")
     args = parser.parse_args(list(argv) if argv is not None else None)
     unseen = max(1, args.houses // 3)
     cfg = WorldConfig(seed=args.seed, seen_houses=max(1, args.houses - unseen), unseen_houses=unseen)
-    info = generate_world(args.out_dir, cfg)
+    info = generate_world(args.out_dir, cfg, workers=args.workers)
     print(f"wrote {info.num_viewpoints} viewpoints, paths {info.num_paths} to {info.root}")

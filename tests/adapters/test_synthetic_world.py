@@ -141,7 +141,7 @@ def test_instructions_are_grounded_and_varied(world):
 
 
 def test_world_is_deterministic_for_a_seed(world, tmp_path):
-    again = generate_world(tmp_path / "again", SMALL)
+    again = generate_world(tmp_path / "again", SMALL, workers=2)  # same bytes from worker processes
     patterns = ("connectivity/*", "r2r/*", "images/**/*.png", "images/**/*.jpg")
     assert _tree_hash(world.root, patterns) == _tree_hash(again.root, patterns)
     # a fresh interpreter with another hash seed writes the same graphs and annotations
