@@ -199,18 +199,24 @@ class TagaVLMAgent(NavAgent):
 
     @classmethod
     def from_config(cls, config: TagaVLMAgentConfig) -> "TagaVLMAgent":
-        """Load the checkpoint (local files only), its tokenizer, and the image store."""
+        """Load the checkpoint (any layout ``checkpoints.load_tagavlm`` reads; local files only), its
+        tokenizer (or ``config.tokenizer``), and open the image store."""
         if config.checkpoint is None:
             raise ConfigError("checkpoint: a local checkpoint folder is required to build TagaVLM")
-        if not Path(config.checkpoint).exists():
-            raise ConfigError(f"checkpoint: {config.checkpoint} does not exist")
-        from transformers import AutoTokenizer
+        if not Path(config.checkpoint).is_dir():
+            raise ConfigError(f"checkpoint: {config.checkpoint} is not a folder")
+        if config.tokenizer is not None and not Path(config.tokenizer).is_dir():
+            raise ConfigError(f"tokenizer: {config.tokenizer} is not a folder")
+        from .checkpoints import load_tagavlm, load_tokenizer
 
-        from .checkpoints import load_model
-
-        model = load_model(config.checkpoint, dtype=TORCH_DTYPES[config.dtype])
-        tokenizer = AutoTokenizer.from_pretrained(str(config.tokenizer or config.checkpoint), local_files_only=True)
-        return cls(config, model, tokenizer, open_image_store(config.image_store))
+        image_store = open_image_store(config.image_store)  # fail on a bad path before loading weights
+        model, tokenizer = load_tagavlm(config.checkpoint, torch_dtype=TORCH_DTYPES[config.dtype], device=config.device)
+        if config.tokenizer is not None:
+            tokenizer = load_tokenizer(config.tokenizer)
+        if tokenizer is None:
+            where = config.tokenizer or config.checkpoint
+            raise ConfigError(f"tokenizer: no tokenizer files in {where}; set tokenizer: to a tokenizer folder")
+        return cls(config, model, tokenizer, image_store)
 
     # ------------------------------------------------------------------ NavAgent
     def reset_batch(self, episodes: Sequence[Episode]) -> None:

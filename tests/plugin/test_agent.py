@@ -309,3 +309,113 @@ def test_config_errors_name_the_field(tmp_path):
     eval_yaml.write_text("agent: tagavlm\nagent_options:\n  decode: generate\n  budget_fallback: authors\n")
     cfg = load_agent_config(eval_yaml, ["max_decisions=7"])
     assert (cfg.decode, cfg.budget_fallback, cfg.max_decisions) == ("generate", "authors", 7)
+
+
+# --- on the built-in harness ------------------------------------------------------------------
+
+BUILTIN_BUDGET = 4
+
+
+def _penalise_stop(agent: TagaVLMAgent, tokenizer) -> None:
+    """Same device as ``reluctant_model``, on a model that came from a checkpoint."""
+    stop_ids = tokenizer.encode(STOP_ANSWER, add_special_tokens=False)
+    node_ids = tokenizer.encode("<node>", add_special_tokens=False)
+    first_diff = next(a for a, b in zip(stop_ids, node_ids) if a != b)
+
+    def penalise(module, args, output):
+        output = output.clone()
+        output[..., first_diff] -= STOP_PENALTY
+        return output
+
+    agent.model.lm_head.register_forward_hook(penalise)
+
+
+@pytest.fixture(scope="module")
+def synthetic_world(tmp_path_factory):
+    from harness_adapters.synthetic.world import WorldConfig, generate_world
+
+    return generate_world(tmp_path_factory.mktemp("world"),
+                          WorldConfig(seen_houses=1, unseen_houses=1, train_paths_per_house=1, val_paths_per_house=2))
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory, model, tokenizer):
+    folder = tmp_path_factory.mktemp("tiny_tagavlm")
+    model.save_pretrained(folder)
+    tokenizer.save_pretrained(folder)
+    return folder
+
+
+def _builtin_run(env_factory, agent, items, batch_size):
+    from harness_adapters.builtin.runner import run_episodes
+
+    env = env_factory(batch_size)
+    return {r.instr_id: (r.trajectory, r.scores) for r in run_episodes(env, agent, items, BUILTIN_BUDGET)}
+
+
+def test_registered_tagavlm_runs_whole_episodes_on_the_synthetic_world(synthetic_world, checkpoint, tokenizer):
+    """Checkpoint on disk -> eval config -> ``build_agent('tagavlm')`` -> built-in runner, batch 1 == batch 4."""
+    from harness_adapters.builtin.agents import build_agent
+    from harness_adapters.builtin.env import R2RBatchEnv
+    from harness_adapters.builtin.evaluate import EvalConfig
+    from harness_adapters.builtin.episodes import load_episodes
+
+    root = synthetic_world.root
+    options = {"checkpoint": str(checkpoint),
+               "image_store": {"kind": "skybox", "path": str(synthetic_world.images_dir),
+                               "views_path": str(synthetic_world.images_dir), "ext": synthetic_world.image_ext}}
+    items = load_episodes(root, "val_unseen")
+    runs = {}
+    for batch_size in (1, 4):
+        cfg = EvalConfig(agent="tagavlm", split="val_unseen", data_dir=root, batch_size=batch_size,
+                         max_decisions=BUILTIN_BUDGET, agent_options=options)
+        env = R2RBatchEnv(root, "val_unseen", batch_size=batch_size)
+        agent = build_agent("tagavlm", cfg, env)
+        assert isinstance(agent, TagaVLMAgent) and agent.config.batch_size == batch_size
+        _penalise_stop(agent, tokenizer)
+        runs[batch_size] = _builtin_run(lambda b: env, agent, items, batch_size)
+    assert {k: v[0] for k, v in runs[1].items()} == {k: v[0] for k, v in runs[4].items()}
+    assert max(len(traj) for traj, _ in runs[1].values()) > 2, "episodes should take several decisions"
+    for traj, scores in runs[4].values():
+        assert all(abs(sum(s.values()) - 1.0) < 1e-9 for s in scores)
+
+
+def test_registered_factory_names_bad_agent_options():
+    from harness_adapters.builtin_tagavlm import agent_config_from_eval_config
+
+    with pytest.raises(ConfigError, match="agent_options.decode"):
+        agent_config_from_eval_config(SimpleNamespace(agent_options={"decode": "beam"}, max_decisions=15, batch_size=2))
+    with pytest.raises(ConfigError, match="agent_options.max_decisions"):
+        agent_config_from_eval_config(SimpleNamespace(agent_options={"max_decisions": 20}, max_decisions=15,
+                                                      batch_size=2))
+    cfg = agent_config_from_eval_config(SimpleNamespace(agent_options={}, max_decisions=9, batch_size=3))
+    assert (cfg.max_decisions, cfg.batch_size) == (9, 3)
+
+
+def test_real_connectivity_batch_1_and_4_and_duet_adapter_agree(data_dir, reluctant_model, tokenizer):
+    """Real val_unseen episodes, random images: built-in runner at batch 1 and 4, and the DUET adapter."""
+    from harness_adapters.builtin.connectivity import Connectivity
+    from harness_adapters.builtin.env import R2RBatchEnv
+    from harness_adapters.builtin.episodes import load_episodes
+
+    connectivity = Connectivity(data_dir)
+    items = load_episodes(data_dir, "val_unseen")[:6]
+
+    def env_factory(batch_size):
+        return R2RBatchEnv(data_dir, "val_unseen", batch_size=batch_size, connectivity=connectivity,
+                           episodes=list(items))
+
+    one = _builtin_run(env_factory, _agent(reluctant_model, tokenizer, batch_size=1, max_decisions=BUILTIN_BUDGET),
+                       items, 1)
+    four = _builtin_run(env_factory, _agent(reluctant_model, tokenizer, batch_size=4, max_decisions=BUILTIN_BUDGET),
+                        items, 4)
+    assert {k: v[0] for k, v in one.items()} == {k: v[0] for k, v in four.items()}
+    duet = TagaVLMDuetAgent(SimpleNamespace(max_action_len=BUILTIN_BUDGET), env_factory(4),
+                            agent=_agent(reluctant_model, tokenizer, batch_size=4, max_decisions=BUILTIN_BUDGET))
+    duet.test()
+    assert {r["instr_id"]: r["trajectory"] for r in duet.get_results()} == {k: v[0] for k, v in one.items()}
+    for item in items:
+        flat = [vp for step in one[item["instr_id"]][0] for vp in step]
+        assert flat[0] == item["path"][0]
+        assert all(connectivity.graph(item["scan"]).is_edge(a, b) for a, b in zip(flat, flat[1:]))
+    assert max(len(traj) for traj, _ in one.values()) > 2

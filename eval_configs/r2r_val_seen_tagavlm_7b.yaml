@@ -1,0 +1,28 @@
+# tagavlm eval --config eval_configs/r2r_val_seen_tagavlm_7b.yaml --data-dir ../shared/data
+# TagaVLM-7B on R2R val_seen (1,021 episodes), constrained scoring over the global action space.
+# The paper reports val_unseen only (see r2r_val_unseen_tagavlm_7b.yaml).
+# Checkpoint: the authors' released TagaVLM-7B (LLaVA-NeXT `llava_qwen` layout; loaded as is, or
+# converted once with `tagavlm convert`) in checkpoints/tagavlm-7b. Images: their HDF5 of the 36
+# MatterSim views per viewpoint (stored BGR; `bgr-as-stored` feeds them exactly as their model was
+# trained) and the Matterport skybox strips for visited-node panoramas. For a checkpoint you trained
+# with eval_configs/train_stage2_r2r.yaml use checkpoint: runs/train_stage2_r2r/final and the
+# image_store section of that file (MapGPT view folder, channel order irrelevant).
+# 7B in bf16 needs about 16 GB of GPU memory for weights; batch 4 keeps the KV caches of the
+# scored answers within an 80 GB card on long episodes.
+agent: tagavlm
+split: val_seen
+output: runs/r2r_val_seen_tagavlm_7b
+batch_size: 4
+max_decisions: 15
+agent_options:
+  checkpoint: checkpoints/tagavlm-7b
+  image_store:
+    kind: hdf5
+    path: data/r2r_views.h5
+    skybox_root: data/matterport_skybox
+    channel_order: bgr-as-stored
+    cache_size: 4096
+  decode: constrained
+  budget_fallback: best_scored
+  device: cuda
+  dtype: bfloat16
