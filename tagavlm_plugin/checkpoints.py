@@ -34,6 +34,7 @@ from transformers import Qwen2Config, SiglipVisionConfig
 
 from .configuration import DEFAULT_IMAGE_TOKEN_ID, DEFAULT_POOL_STRIDE, TagaVLMConfig
 from .modeling import TagaVLMForConditionalGeneration
+from .star_attention import STAR_ATTR
 
 logger = logging.getLogger(__name__)
 
@@ -52,7 +53,7 @@ HF_ONEVISION_MODEL_TYPE = "llava_onevision"
 
 LLAVA_VISION_PREFIX = "model.vision_tower.vision_tower.vision_model."
 LLAVA_STAR_SUFFIX = "self_attn.sprel_linear."
-OUR_STAR_SUFFIX = "self_attn.star_proj."
+OUR_STAR_SUFFIX = f"self_attn.{STAR_ATTR}."
 
 SIGLIP_HEADS_BY_WIDTH = {768: 12, 1024: 16, 1152: 16}
 """Attention heads of the published SigLIP towers by width (base, large, so400m): not inferable from shapes."""

@@ -38,11 +38,10 @@ from transformers.modeling_outputs import BaseModelOutputWithPast, CausalLMOutpu
 from transformers.utils.deprecation import deprecate_kwarg
 
 from .configuration import TagaVLMConfig
+from .star_attention import TEXT_NODE, StarProjection, add_star_parameters, register_star_attention
 
 IGNORE_INDEX = -100
 """Label value ignored by the cross-entropy (visual tokens, padding, prompt)."""
-TEXT_NODE = -1
-"""``node_index`` value of text tokens (no STAR bias)."""
 GENERATION_PREFILL_ONLY_INPUTS = ("pixel_values", "image_features", "node_distances")
 """Inputs that describe the prompt's images: used by the prefill step only (decoded tokens are text)."""
 
@@ -160,8 +159,7 @@ class TagaVLMPreTrainedModel(PreTrainedModel):
         pending = [
             module
             for module in self.modules()
-            if callable(getattr(module, "reset_parameters", None))
-            and hasattr(module, "star_init")
+            if isinstance(module, StarProjection)
             and not getattr(module.weight, "_is_hf_initialized", False)
         ]
         super().initialize_weights()
@@ -190,8 +188,6 @@ class TagaVLMModel(TagaVLMPreTrainedModel):
         text_config = copy.deepcopy(config.text_config)
         text_config._attn_implementation = config.attention_implementation
         if config.star_enabled:
-            from .star_attention import add_star_parameters, register_star_attention
-
             register_star_attention()
             self.language_model = Qwen2Model(text_config)
             add_star_parameters(self.language_model, init=config.star_init, std=config.star_std)
