@@ -153,3 +153,19 @@ def run_train_command(args: argparse.Namespace) -> int:
     finally:
         recipe.cleanup()
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m harness_adapters.cli_train {build-sap,train} ...``: the two commands without the
+    rest of the ``tagavlm`` CLI (what launchers such as ``torchrun`` can run directly)."""
+    parser = argparse.ArgumentParser(prog="python -m harness_adapters.cli_train")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    subparsers.required = True
+    add_build_sap_command(subparsers)
+    add_train_command(subparsers)
+    args = parser.parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,151 @@
+"""The training recipe: shipped configs, validation of the batch arithmetic, schedule, frozen
+parts, and the done-when test: overfit a tiny model, save, load it into the agent, and check the
+agent walks the labelled actions in the built-in harness."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from harness_adapters.builtin.env import R2RBatchEnv
+from harness_adapters.builtin.runner import run_episodes
+from sap_test_helpers import TEST_PROMPT, one_thread, read_metrics, train_config_dict
+from tagavlm_plugin.agent import TagaVLMAgent, TagaVLMAgentConfig
+from tagavlm_plugin.config_utils import ConfigError, from_dict, load_config
+from tagavlm_plugin.image_stores import ImageStoreConfig
+from tagavlm_plugin.presets import tiny_config
+from tagavlm_plugin.modeling import TagaVLMForConditionalGeneration
+from tagavlm_plugin.training.config import DEFAULT_TRAINABLE, TrainConfig
+from tagavlm_plugin.training.dataset import SapDataset
+from tagavlm_plugin.training.recipe import (
+    FINAL_DIRNAME,
+    SapRecipe,
+    apply_trainable,
+    lr_multiplier,
+    parameter_part,
+)
+from tagavlm_plugin.training.samples import iter_samples
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+STAGE_CONFIGS = {"train_stage1_r2r_aug.yaml": 12_500, "train_stage2_r2r.yaml": 5_000}
+OVERFIT_STEPS = 40
+OVERFIT_LOSS = 0.05
+"""'Near zero': the mean answer-token cross-entropy of the last step (chance is log(vocab) = 6)."""
+
+
+@pytest.mark.parametrize("name", sorted(STAGE_CONFIGS))
+def test_shipped_stage_configs_load_and_match_the_paper(name):
+    path = REPO_ROOT / "eval_configs" / name
+    assert path.read_text().startswith("# tagavlm train --config eval_configs/" + name)
+    cfg = load_config(TrainConfig, path)
+    assert cfg.max_steps == STAGE_CONFIGS[name]
+    assert cfg.optim.lr == 1e-5 and cfg.optim.schedule == "cosine" and cfg.warmup_steps > 0
+    assert cfg.batch.effective_batch_size == 16
+    assert cfg.resolve_accumulation(8) * 8 * cfg.batch.per_device_batch_size == 16
+    assert "vision_tower" not in cfg.model.trainable and set(cfg.model.trainable) == set(DEFAULT_TRAINABLE)
+    if name == "train_stage2_r2r.yaml":  # stage 2 starts from stage 1's result
+        stage1 = load_config(TrainConfig, REPO_ROOT / "eval_configs" / "train_stage1_r2r_aug.yaml")
+        assert cfg.model.init_from == stage1.checkpoint.output_dir / FINAL_DIRNAME
+
+
+def _minimal(**sections) -> dict:
+    return {"data": {"train": ["x"]}, **sections}
+
+
+def test_batch_arithmetic_and_bad_values_name_the_field():
+    cfg = from_dict(TrainConfig, _minimal(batch={"effective_batch_size": 16, "per_device_batch_size": 2}))
+    assert cfg.resolve_accumulation(1) == 8 and cfg.resolve_accumulation(8) == 1
+    with pytest.raises(ConfigError, match=r"batch.effective_batch_size: 16 is not divisible .* world size \(3\)"):
+        cfg.resolve_accumulation(3)
+    fixed = from_dict(TrainConfig, _minimal(batch={"per_device_batch_size": 2, "gradient_accumulation_steps": 4}))
+    with pytest.raises(ConfigError, match=r"batch.gradient_accumulation_steps: .* world size 4 = 32, but batch.effective_batch_size is 16"):
+        fixed.resolve_accumulation(4)
+    assert fixed.resolve_accumulation(2) == 4
+    cases = [
+        (_minimal(optim={"lr": 0}), "optim.lr"),
+        (_minimal(model={"preset": "tiny", "trainable": ["llm", "eyes"]}), "model.trainable: unknown part 'eyes'"),
+        (_minimal(model={"preset": "tiny", "init_from": "ckpt"}), "exactly one of model.init_from"),
+        (_minimal(optim={"warmup_ratio": 1.5}), "optim.warmup_ratio"),
+        (_minimal(distributed={"strategy": "zero3"}), "distributed.strategy"),
+        (_minimal(checkpoint={"resume": "sometimes"}), "checkpoint.resume"),
+        ({"data": {"train": []}}, "data.train"),
+        (_minimal(batch={"per_device": 2}), "unknown config key batch.per_device"),
+    ]
+    for data, message in cases:
+        with pytest.raises(ConfigError, match=message):
+            from_dict(TrainConfig, data)
+
+
+def test_warmup_then_cosine_schedule():
+    values = [lr_multiplier(s, 10, 110, "cosine", 0.1) for s in range(110)]
+    assert values[0] == pytest.approx(0.1) and values[9] == pytest.approx(1.0)  # linear warm-up
+    assert values[10] == pytest.approx(1.0)
+    assert values[60] == pytest.approx(0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * 0.5)))
+    assert all(a >= b for a, b in zip(values[10:], values[11:]))  # monotone decay
+    assert lr_multiplier(110, 10, 110, "cosine", 0.1) == pytest.approx(0.1)
+    assert lr_multiplier(50, 0, 100, "constant", 0.0) == 1.0
+
+
+def test_trainable_parts_freeze_siglip_and_cover_every_parameter():
+    model = TagaVLMForConditionalGeneration(tiny_config(star_init="normal"))
+    counts = apply_trainable(model, DEFAULT_TRAINABLE)
+    assert set(counts) == set(DEFAULT_TRAINABLE)
+    for name, param in model.named_parameters():
+        part = parameter_part(name)
+        assert param.requires_grad == (part != "vision_tower"), name
+    star = [n for n, _ in model.named_parameters() if parameter_part(n) == "star"]
+    assert len(star) == 2 * model.config.text_config.num_hidden_layers  # weight + bias per layer
+    only_star = apply_trainable(model, ["star"])
+    assert set(only_star) == {"star"}
+    with pytest.raises(ValueError, match="belongs to no known part"):
+        parameter_part("something.else")
+
+
+def test_overfit_then_the_agent_walks_the_labelled_actions(tmp_path, sap_dir, views_dir, tokenizer_dir, data_dir):
+    samples = list(iter_samples(sap_dir))
+    cfg = from_dict(TrainConfig, train_config_dict(
+        tmp_path / "run", sap_dir, views_dir, tokenizer_dir,
+        max_steps=OVERFIT_STEPS,
+        optim={"lr": 5e-3, "warmup_ratio": 0.1, "schedule": "cosine"},
+        batch={"effective_batch_size": len(samples), "per_device_batch_size": len(samples) // 2},
+        checkpoint={"output_dir": str(tmp_path / "run"), "save_every_steps": 0},
+        logging={"log_every_steps": 10, "progress_bar": False},
+    ))
+    recipe = SapRecipe(cfg)
+    with one_thread():
+        try:
+            recipe.setup()
+            assert recipe.plan.accumulation_steps == 2
+            frozen = {n: p.detach().clone() for n, p in recipe.model.named_parameters() if not p.requires_grad}
+            assert frozen and all(parameter_part(n) == "vision_tower" for n in frozen)
+            recipe.train()
+            after = dict(recipe.model.named_parameters())
+            assert all(torch.equal(frozen[n], after[n]) for n in frozen)  # SigLIP untouched
+        finally:
+            recipe.cleanup()
+    metrics = read_metrics(tmp_path / "run")
+    assert [m["step"] for m in metrics] == [10, 20, 30, 40]
+    assert metrics[-1]["loss"] < OVERFIT_LOSS < metrics[0]["loss"]
+    assert all(m["samples_per_s"] > 0 and m["lr"] >= 0 for m in metrics)
+
+    # Load the saved checkpoint the way an evaluation does, and navigate with it.
+    agent = TagaVLMAgent.from_config(TagaVLMAgentConfig(
+        checkpoint=tmp_path / "run" / FINAL_DIRNAME, prompt=TEST_PROMPT,
+        image_store=ImageStoreConfig(kind="views", path=views_dir, ext="png"), batch_size=2))
+    env = R2RBatchEnv(data_dir, "train", batch_size=2)
+    instr_ids = sorted({s.instr_id for s in samples})
+    results = run_episodes(env, agent, [env.by_instr_id[i] for i in instr_ids])
+    dataset = SapDataset([sap_dir], TEST_PROMPT)
+    labels = {(s.instr_id, s.step): dataset[k].answer for k, s in enumerate(samples)}
+    for result in results:
+        gt = env.by_instr_id[result.instr_id]["path"]
+        walked = [vp for hop in result.trajectory for vp in hop]
+        assert walked == gt, f"{result.instr_id}: walked {walked}, labels say {gt}"
+        assert not result.forced_stop and result.decisions == len(gt)
+        for step, scores in enumerate(result.scores):
+            best = max(scores, key=scores.get)
+            label = labels[(result.instr_id, step)]
+            expected = "stop" if label.startswith("<stop>") else gt[step + 1]
+            assert best == expected and scores[best] > 0.5
