@@ -47,6 +47,16 @@ SKYBOX_SUBDIR = "matterport_skybox_images"
 SKYBOX_SUFFIX = "_skybox_small.jpg"
 """File name suffix of the small skybox strip (``{vp}_skybox_small.jpg``)."""
 
+SKYBOX_FACES = 6
+"""MatterSim's ``downsize_skybox.py`` puts the six cube faces side by side: up, the four sides
+(heading increasing left to right), down."""
+
+SKYBOX_SIDE_FACES = slice(1, 5)
+"""Faces 1..4: the 360° ring around the horizon, the part of the strip a panorama node shows."""
+
+SkyboxFaces = Literal["sides", "all"]
+"""``sides``: the four side faces (a 360° strip without the floor/ceiling faces); ``all``: the file."""
+
 
 def _check_view_index(view_index: int) -> int:
     if isinstance(view_index, bool) or not isinstance(view_index, (int, np.integer)):
@@ -190,12 +200,19 @@ class ViewFolderStore(_ViewOnlyStore):
 class SkyboxPanoramaStore(ImageStore):
     """Skybox strips ``{root}/{scan}/matterport_skybox_images/{vp}_skybox_small.jpg`` as panoramas.
 
-    Discrete views are not part of the skybox layout; they are delegated to ``views``.
+    The file holds the six cube faces side by side (``SKYBOX_FACES``); by default the panorama is
+    cropped to the four side faces, the 360° view around the horizon, because the up and down
+    faces (ceiling, floor) cost image area and carry little for navigation. Discrete views are not
+    part of the skybox layout; they are delegated to ``views``.
     """
 
-    def __init__(self, root: str | os.PathLike, views: ImageStore | None = None) -> None:
+    def __init__(self, root: str | os.PathLike, views: ImageStore | None = None,
+                 faces: SkyboxFaces = "sides") -> None:
+        if faces not in ("sides", "all"):
+            raise ValueError(f"faces must be 'sides' or 'all', got {faces!r}")
         self.root = Path(root)
         self.views = views
+        self.faces: SkyboxFaces = faces
         if not self.root.is_dir():
             raise FileNotFoundError(f"skybox folder not found: {self.root}")
 
@@ -203,7 +220,18 @@ class SkyboxPanoramaStore(ImageStore):
         return self.root / scan / SKYBOX_SUBDIR / f"{viewpoint}{SKYBOX_SUFFIX}"
 
     def panorama(self, scan: str, viewpoint: str) -> Image.Image:
-        return _open_rgb(self.panorama_path(scan, viewpoint))
+        path = self.panorama_path(scan, viewpoint)
+        strip = _open_rgb(path)
+        if self.faces == "all":
+            return strip
+        face = strip.width // SKYBOX_FACES
+        if face < 1 or strip.width != SKYBOX_FACES * face:
+            raise ValueError(
+                f"{path}: width {strip.width} is not {SKYBOX_FACES} cube faces side by side; "
+                "use faces='all' (config: skybox_faces) for other panorama layouts"
+            )
+        sides = SKYBOX_SIDE_FACES
+        return strip.crop((sides.start * face, 0, sides.stop * face, strip.height))
 
     def view(self, scan: str, viewpoint: str, view_index: int) -> Image.Image:
         if self.views is None:
@@ -341,6 +369,8 @@ class ImageStoreConfig:
     """For ``skybox``: the discrete views (HDF5 file by suffix, else a view folder); optional."""
     skybox_root: Path | None = None
     """For ``hdf5`` / ``views``: read panoramas from this skybox root instead of stitching them."""
+    skybox_faces: SkyboxFaces = "sides"
+    """Skybox panoramas: ``sides`` crops the six-face strip to its four side faces; ``all`` keeps it."""
     ext: str = "jpg"
     """File extension of view folders."""
     channel_order: ChannelOrder = "rgb"
@@ -361,6 +391,8 @@ class ImageStoreConfig:
             raise ValueError(f"channel_order must be 'rgb' or 'bgr-as-stored', got {self.channel_order!r}")
         if not self.ext.lstrip("."):
             raise ValueError("ext must name a file extension such as 'jpg'")
+        if self.skybox_faces not in ("sides", "all"):
+            raise ValueError(f"skybox_faces must be 'sides' or 'all', got {self.skybox_faces!r}")
         if self.cache_size < 0:
             raise ValueError(f"cache_size must be >= 0, got {self.cache_size}")
         if self.views_path is not None and self.kind != "skybox":
@@ -388,11 +420,11 @@ def open_image_store(cfg: ImageStoreConfig) -> ImageStore:
         store = ViewFolderStore(cfg.path, ext=cfg.ext)
     elif cfg.kind == "skybox":
         views = _open_views(cfg.views_path, cfg) if cfg.views_path is not None else None
-        store = SkyboxPanoramaStore(cfg.path, views=views)
+        store = SkyboxPanoramaStore(cfg.path, views=views, faces=cfg.skybox_faces)
     else:
         store = StitchedPanoramaStore(_open_views(cfg.path, cfg))
     if cfg.skybox_root is not None:
-        store = SkyboxPanoramaStore(cfg.skybox_root, views=store)
+        store = SkyboxPanoramaStore(cfg.skybox_root, views=store, faces=cfg.skybox_faces)
     if cfg.cache_size > 0:
         store = CachedImageStore(store, max_items=cfg.cache_size)
     return store

@@ -12,6 +12,7 @@ from PIL import Image
 from tagavlm_plugin.constants import HORIZON_ROW, NUM_VIEWS, VIEWS_PER_ROW
 from tagavlm_plugin.config_utils import ConfigError, from_dict
 from tagavlm_plugin.image_stores import (
+    SKYBOX_FACES,
     SKYBOX_SUBDIR,
     SKYBOX_SUFFIX,
     CachedImageStore,
@@ -111,14 +112,33 @@ def test_stitched_panorama_is_horizon_row_in_heading_order(tmp_path):
     assert np.array_equal(np.asarray(ViewFolderStore(tmp_path, ext="png").panorama(SCAN, VP)), np.asarray(pano))
 
 
+FACE = 16
+FACE_COLOURS = [(250, 250, 250), (200, 20, 20), (20, 200, 20), (20, 20, 200), (200, 200, 20), (10, 10, 10)]
+
+
+def write_skybox(root: Path, viewpoint: str = VP, width: int = SKYBOX_FACES * FACE) -> Path:
+    """A six-face strip: up, four sides, down, each face one flat colour."""
+    folder = root / SCAN / SKYBOX_SUBDIR
+    folder.mkdir(parents=True, exist_ok=True)
+    strip = Image.new("RGB", (width, FACE))
+    for k, colour in enumerate(FACE_COLOURS):
+        strip.paste(colour, (k * FACE, 0, (k + 1) * FACE, FACE))
+    strip.save(folder / f"{viewpoint}{SKYBOX_SUFFIX}", quality=100)
+    return root
+
+
 def test_skybox_reads_panorama_and_delegates_views(tmp_path):
-    sky = tmp_path / "sky"
-    (sky / SCAN / SKYBOX_SUBDIR).mkdir(parents=True)
-    Image.new("RGB", (48, 8), (1, 250, 9)).save(sky / SCAN / SKYBOX_SUBDIR / f"{VP}{SKYBOX_SUFFIX}", quality=100)
+    sky = write_skybox(tmp_path / "sky")
     alone = SkyboxPanoramaStore(sky)
-    pano = alone.panorama(SCAN, VP)
-    assert pano.size == (48, 8)
-    assert np.abs(np.asarray(pano, int) - (1, 250, 9)).max() <= 3  # jpeg tolerance
+    pano = np.asarray(alone.panorama(SCAN, VP), int)
+    assert pano.shape == (FACE, 4 * FACE, 3)  # the four side faces
+    for k in range(4):
+        assert np.abs(pano[FACE // 2, k * FACE + FACE // 2] - FACE_COLOURS[k + 1]).max() <= 8  # jpeg tolerance
+    full = SkyboxPanoramaStore(sky, faces="all").panorama(SCAN, VP)
+    assert full.size == (SKYBOX_FACES * FACE, FACE)
+    write_skybox(sky, "odd", width=SKYBOX_FACES * FACE + 3)
+    with pytest.raises(ValueError, match="6 cube faces"):
+        alone.panorama(SCAN, "odd")
     with pytest.raises(FileNotFoundError, match=f"other{SKYBOX_SUFFIX}"):
         alone.panorama(SCAN, "other")
     with pytest.raises(LookupError, match="no discrete views"):
@@ -173,8 +193,10 @@ def test_config_validation_and_open(tmp_path):
     assert isinstance(stitched, StitchedPanoramaStore) and isinstance(stitched.views, HDF5ViewStore)
     cached = open_image_store(ImageStoreConfig(kind="views", path=views_root, ext="png", cache_size=8))
     assert isinstance(cached, CachedImageStore)
-    sky = open_image_store(ImageStoreConfig(kind="skybox", path=tmp_path, views_path=h5))
-    assert isinstance(sky, SkyboxPanoramaStore) and isinstance(sky.views, HDF5ViewStore)
+    sky = open_image_store(ImageStoreConfig(kind="skybox", path=tmp_path, views_path=h5, skybox_faces="all"))
+    assert isinstance(sky, SkyboxPanoramaStore) and isinstance(sky.views, HDF5ViewStore) and sky.faces == "all"
+    with pytest.raises(ValueError, match="skybox_faces"):
+        ImageStoreConfig(kind="skybox", path=tmp_path, skybox_faces="ring")
     with pytest.raises(ValueError, match="HDF5 file"):
         ImageStoreConfig(kind="hdf5", path=views_root)
     with pytest.raises(ValueError, match="views_path"):
