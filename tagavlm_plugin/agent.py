@@ -94,8 +94,8 @@ class TagaVLMAgentConfig:
     dtype: DType = "float32"
     """Model weights' dtype."""
     use_star: bool = True
-    """False: do not pass node distances (STAR bias off at inference), the no-STAR ablation for
-    a checkpoint trained with STAR. A checkpoint built without STAR ignores distances anyway."""
+    """False: all node distances are passed as 0, so STAR adds no bias (the no-STAR ablation for a
+    checkpoint trained with STAR). A checkpoint built without STAR ignores distances anyway."""
     visual_cache: bool = True
     """Encode each distinct node image once per episode; False re-encodes every step (benchmarks)."""
 
@@ -318,13 +318,13 @@ class TagaVLMAgent(NavAgent):
             attention_mask[r, width - len(ids):] = 1
         inputs = {"input_ids": input_ids.to(self.device), "attention_mask": attention_mask.to(self.device),
                   "image_features": features}
-        if self.config.use_star:
-            most = max(len(prompt.nodes) for prompt in prompts)
-            distances = torch.zeros((len(prompts), most, most), dtype=torch.float32)  # (B, K, K)
+        most = max(len(prompt.nodes) for prompt in prompts)
+        distances = torch.zeros((len(prompts), most, most), dtype=torch.float32)  # (B, K, K), zero-padded
+        if self.config.use_star:  # all-zero distances = no STAR bias (the no-STAR ablation)
             for r, prompt in enumerate(prompts):
                 n = len(prompt.nodes)
                 distances[r, :n, :n] = torch.from_numpy(prompt.node_distances)  # (N_r, N_r) metres
-            inputs["node_distances"] = distances.to(self.device)
+        inputs["node_distances"] = distances.to(self.device)
         return inputs
 
     def _visual_tokens(self, states: list[_EpisodeState], prompts: list[NavPrompt]) -> torch.Tensor:
