@@ -14,8 +14,9 @@ forward+backward (gradients to q, k, v and the STAR weights). The three methods:
   ``position_bias`` (merged with the causal mask into a float mask), i.e. STAR done the obvious way;
 * ``fast``: ``star_sdpa_attention_forward`` (bias folded into K extra q/k dims, V zero-padded).
 
-Time is the minimum of ``--repeats`` runs after one warm-up, the methods interleaved run by run
-(the machine may be shared: the minimum is the least-disturbed run). Memory: CPU has no
+Time is the minimum over 2-9 timed runs (``--repeats``, ``--budget``) after one warm-up, the methods
+interleaved run by run (the machine may be shared: the minimum is the least-disturbed run; the load
+average is printed so a reader can judge the noise). Memory: CPU has no
 ``torch.cuda.max_memory_allocated``, so the warm-up run is recorded with
 ``torch.profiler.profile(profile_memory=True)`` and every tensor allocation and free inside the
 call is replayed in time order; ``peak`` = bytes of the inputs (alive throughout, as in the CUDA
@@ -26,6 +27,7 @@ caching or the process RSS. Prints; never asserts.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -40,7 +42,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from tagavlm_plugin.star_attention import (  # noqa: E402
     TEXT_NODE,
     StarProjection,
-    _star_rows,
     materialise_star_bias,
     star_sdpa_attention_forward,
 )
@@ -57,6 +58,7 @@ TARGET_TIME_RATIO = 2.0
 TARGET_MEMORY_RATIO = 2.0
 TARGET_SPEEDUP_VS_MATERIALISED = 3.0
 METHODS = ("plain", "materialised", "fast")
+MAX_REPEATS = 9
 
 
 class _Layer(nn.Module):
@@ -105,8 +107,7 @@ def method_call(name: str, layer: _Layer, inputs: Inputs) -> Callable[[], torch.
     if name == "materialised":
 
         def materialised() -> torch.Tensor:
-            rows = _star_rows(layer, q, k, **star)
-            bias = materialise_star_bias(rows, q.dtype)  # (B, H, L, L)
+            bias = materialise_star_bias(layer, q, k, **star)  # (B, H, L, L)
             return sdpa_attention_forward(layer, q, k, v, None, scaling=scaling, position_bias=bias)[0]
 
         return materialised
@@ -149,11 +150,13 @@ class Result:
     seconds: float
     peak_bytes: int
     added_bytes: int
+    rounds: int
 
 
-def measure_cell(length: int, num_heads: int, backward: bool, repeats: int) -> dict[str, Result]:
+def measure_cell(length: int, num_heads: int, backward: bool, min_repeats: int, budget_s: float) -> dict[str, Result]:
     """All methods on the same inputs; timed runs interleave the methods so that load from other
-    processes on a shared machine hits them alike, and the minimum is reported (the least-disturbed run)."""
+    processes on a shared machine hits them alike, and the minimum is reported (the least-disturbed
+    run). Cheap cells get more rounds (up to MAX_REPEATS) within ``budget_s``."""
     layer = _Layer(num_heads)
     inputs = make_inputs(length, num_heads, requires_grad=backward)
     baseline = inputs.nbytes() + sum(p.numel() * p.element_size() for p in layer.parameters())
@@ -163,24 +166,31 @@ def measure_cell(length: int, num_heads: int, backward: bool, repeats: int) -> d
         for name, call in calls.items()
     }
     times: dict[str, list[float]] = {name: [] for name in METHODS}
-    for _ in range(repeats):
+    cell_start = time.perf_counter()
+    rounds = 0
+    while rounds < min_repeats or (rounds < MAX_REPEATS and time.perf_counter() - cell_start < budget_s):
         for name, call in calls.items():
             start = time.perf_counter()
             run_once(call, layer, inputs, backward)
             times[name].append(time.perf_counter() - start)
-    return {name: Result(min(times[name]), baseline + added[name], added[name]) for name in METHODS}
+        rounds += 1
+    return {name: Result(min(times[name]), baseline + added[name], added[name], rounds) for name in METHODS}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--repeats", type=int, default=3, help="timed runs per method and cell (minimum reported)")
+    parser.add_argument("--repeats", type=int, default=2, help="least timed runs per method and cell (minimum reported)")
+    parser.add_argument("--budget", type=float, default=8.0, help="seconds per cell after which no new round starts")
     parser.add_argument("--quick", action="store_true", help="only L=1024")
     args = parser.parse_args()
     lengths = SEQUENCE_LENGTHS[:1] if args.quick else SEQUENCE_LENGTHS
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, fp32 CPU, batch 1, head_dim {HEAD_DIM}, K={NUM_NODES}")
+    print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads on {os.cpu_count()} CPUs, fp32, batch 1, "
+        f"head_dim {HEAD_DIM}, K={NUM_NODES}; load average {os.getloadavg()[0]:.1f} (1 min)"
+    )
     header = (
         "| L | H | pass | plain ms | materialised ms | fast ms | fast/plain time | materialised/fast time "
-        "| plain peak MiB | materialised peak MiB | fast peak MiB | fast/plain peak | fast/plain added |"
+        "| plain peak MiB | materialised peak MiB | fast peak MiB | fast/plain peak | fast/plain added | runs |"
     )
     print(header)
     print("|" + "---|" * (header.count("|") - 1))
@@ -189,7 +199,7 @@ def main() -> None:
     for length in lengths:
         for num_heads in HEAD_COUNTS:
             for backward in (False, True):
-                results = measure_cell(length, num_heads, backward, args.repeats)
+                results = measure_cell(length, num_heads, backward, args.repeats, args.budget)
                 plain, materialised, fast = (results[name] for name in METHODS)
                 time_ratio = fast.seconds / plain.seconds
                 speedup = materialised.seconds / fast.seconds
@@ -200,7 +210,7 @@ def main() -> None:
                     f"| {plain.seconds * 1e3:.0f} | {materialised.seconds * 1e3:.0f} | {fast.seconds * 1e3:.0f} "
                     f"| {time_ratio:.2f}x | {speedup:.1f}x "
                     f"| {plain.peak_bytes / MIB:.0f} | {materialised.peak_bytes / MIB:.0f} | {fast.peak_bytes / MIB:.0f} "
-                    f"| {memory_ratio:.2f}x | {added_ratio:.2f}x |",
+                    f"| {memory_ratio:.2f}x | {added_ratio:.2f}x | {plain.rounds} |",
                     flush=True,
                 )
                 if length == SEQUENCE_LENGTHS[-1]:
@@ -211,7 +221,7 @@ def main() -> None:
                         f"{speedup:.1f}x faster than materialised "
                         f"({'met' if speedup >= TARGET_SPEEDUP_VS_MATERIALISED else 'MISSED'})"
                     )
-    print(f"\ntotal {time.perf_counter() - started:.0f} s")
+    print(f"\ntotal {time.perf_counter() - started:.0f} s; load average {os.getloadavg()[0]:.1f} (1 min)")
     for verdict in verdicts:
         print("target at L=4096:", verdict)
 

@@ -242,7 +242,7 @@ def _query_distance_rows(rows: _StarRows) -> torch.Tensor:
     return distance_rows * (rows.query_nodes >= 0)[..., None]
 
 
-def materialise_star_bias(rows: _StarRows, dtype: torch.dtype) -> torch.Tensor:
+def _bias_from_rows(rows: _StarRows, dtype: torch.dtype) -> torch.Tensor:
     """(B, H, L_q, L_kv) bias ``-w_h * D_hat[p, q]`` built directly from the definition (reference)."""
     batch, query_length = rows.query_nodes.shape
     query_nodes = rows.query_nodes[:, :, None]  # (B, L_q, 1)
@@ -253,6 +253,22 @@ def materialise_star_bias(rows: _StarRows, dtype: torch.dtype) -> torch.Tensor:
     distance_hat = pair_distances * different_visual  # (B, L_q, L_kv)
     bias = rows.negative_weight[None, :, None, None] * distance_hat[:, None]  # (B, H, L_q, L_kv)
     return bias.to(dtype)
+
+
+def materialise_star_bias(
+    module: nn.Module,
+    query: torch.Tensor,
+    key: torch.Tensor,
+    node_index: torch.Tensor | None,
+    node_distances: torch.Tensor | None,
+) -> torch.Tensor | None:
+    """The (B, H, L_q, L_kv) STAR bias of one layer for these queries/keys, or None where it is zero.
+
+    What ``"star_eager"`` adds to the scores; for inspection, plots, and the materialised baseline of
+    ``benchmarks/star_attention.py``. Costs B * H * L_q * L_kv numbers: not for long prompts.
+    """
+    rows = _star_rows(module, query, key, node_index, node_distances)
+    return None if rows is None else _bias_from_rows(rows, query.dtype)
 
 
 def _repeat_kv(states: torch.Tensor, groups: int) -> torch.Tensor:
@@ -411,7 +427,7 @@ def star_eager_attention_forward(
     value_states = _repeat_kv(value, groups)  # (B, H, L_kv, D)
 
     scores = torch.matmul(query, key_states.transpose(2, 3)) * scale  # (B, H, L_q, L_kv)
-    scores = scores + materialise_star_bias(rows, scores.dtype)  # (B, H, L_q, L_kv)
+    scores = scores + _bias_from_rows(rows, scores.dtype)  # (B, H, L_q, L_kv)
     allowed: torch.Tensor | None = None
     if causal:
         positions_q = torch.arange(query_length, device=query.device)[:, None]  # (L_q, 1)

@@ -16,7 +16,6 @@ from tagavlm_plugin.star_attention import (
     STAR_SDPA,
     TEXT_NODE,
     StarProjection,
-    _StarRows,
     add_star_parameters,
     materialise_star_bias,
     register_star_attention,
@@ -32,6 +31,7 @@ BATCH = 3
 SEQ_LEN = 14
 NUM_NODES = 4
 PAD_LEFT = (0, 3, 5)  # left padding per row of the batch
+BF16_LOGIT_TOLERANCE = 2e-2  # bf16 has 8 mantissa bits; measured error of both paths ~3e-3 on logits ~0.4
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -162,12 +162,14 @@ def test_sanitize_distances_is_finite_capped_and_zero_on_diagonal() -> None:
 
 def test_materialised_bias_follows_the_definition() -> None:
     nodes = torch.tensor([[TEXT_NODE, 0, 0, 1, TEXT_NODE, 2]])
-    distances = sanitize_distances(torch.tensor([[[0.0, 2.0, 7.0], [2.0, 0.0, 3.0], [7.0, 3.0, 0.0]]]))
+    distances = torch.tensor([[[0.0, 2.0, 7.0], [2.0, 0.0, 3.0], [7.0, 3.0, 0.0]]])
+    module = _Attention(2, 1)
     weight = torch.tensor([0.5, -1.0])
-    bias = materialise_star_bias(
-        _StarRows(negative_weight=-weight, query_nodes=nodes, key_nodes=nodes, distances=distances), torch.float32
-    )
-    assert bias.shape == (1, 2, 6, 6)
+    with torch.no_grad():
+        module.star_proj.weight[:, 0] = weight
+    states = torch.zeros(1, 2, 6, 8)  # (B, H, L, D): only the shapes matter
+    bias = materialise_star_bias(module, states, states[:, :1], nodes, distances)
+    assert bias is not None and bias.shape == (1, 2, 6, 6)
     d_hat = torch.zeros(6, 6)
     for p, node_p in enumerate(nodes[0].tolist()):
         for q, node_q in enumerate(nodes[0].tolist()):
@@ -323,11 +325,15 @@ def test_bf16_with_unreachable_distances_stays_finite() -> None:
     batch["node_distances"][:, 0, 1:] = math.inf
     batch["node_distances"][:, 1:, 0] = math.inf
     batch["node_distances"][0, 2, 3] = math.nan
+    valid = valid_positions(batch["attention_mask"])
+    with torch.no_grad():
+        reference_fp32 = models[STAR_EAGER](**batch).logits  # (B, L, V)
     for name, model in models.items():
         model = model.to(torch.bfloat16)
         output = model(**batch).logits
-        output[valid_positions(batch["attention_mask"])].float().pow(2).mean().backward()
+        output[valid].float().pow(2).mean().backward()
         assert torch.isfinite(output).all(), name
+        assert (output.float() - reference_fp32)[valid].abs().max().item() <= BF16_LOGIT_TOLERANCE, name
         for projection in star_projections(model):
             assert torch.isfinite(projection.weight.grad).all(), name
 
