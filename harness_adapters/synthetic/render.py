@@ -1,4 +1,4 @@
-"""A small column ray caster: the 36 discrete views and a panorama of a viewpoint (numpy only).
+"""A small column ray caster: the 36 discrete views and the skybox of a viewpoint (numpy only).
 
 Each image column is one horizontal ray from the camera over the floor plan; it is intersected with
 every wall segment (walls are split around doorways; the part above a doorway is a lintel in the
@@ -58,6 +58,10 @@ BASEBOARD_SHADE = 0.6
 """Brightness factor of the skirting board."""
 FLOOR_RASTER_M = 0.05
 """Cell size of the raster that maps a floor point to its room (cheaper than testing rectangles)."""
+SKYBOX_SIDES = 4
+"""Side faces of the skybox (90° each)."""
+SKYBOX_SIDE_STEP_RAD = 2 * math.pi / SKYBOX_SIDES
+"""Heading between the centres of neighbouring side faces."""
 EPS = 1e-9
 
 
@@ -71,20 +75,15 @@ class RenderConfig:
     """Height of a discrete view (4:3 like MatterSim's 640×480)."""
     vfov_deg: float = 60.0
     """Vertical field of view of a discrete view (DUET/MapGPT use 60°)."""
-    pano_width: int = 256
-    """Width of the 360° panorama strip (heading 0° at the left edge, increasing to the right)."""
-    pano_height: int = 64
-    """Height of the panorama strip."""
-    pano_vfov_deg: float = 90.0
-    """Vertical extent of the panorama (symmetric about the horizon)."""
+    skybox_face: int = 64
+    """Side of one square cube face of the skybox panorama (the file is 6 faces wide)."""
 
     def __post_init__(self) -> None:
-        for name in ("view_width", "view_height", "pano_width", "pano_height"):
+        for name in ("view_width", "view_height", "skybox_face"):
             if getattr(self, name) < 4:
                 raise ValueError(f"{name} must be >= 4 pixels, got {getattr(self, name)}")
-        for name in ("vfov_deg", "pano_vfov_deg"):
-            if not 1.0 <= getattr(self, name) < 170.0:
-                raise ValueError(f"{name} must be in [1, 170) degrees, got {getattr(self, name)}")
+        if not 1.0 <= self.vfov_deg < 170.0:
+            raise ValueError(f"vfov_deg must be in [1, 170) degrees, got {self.vfov_deg}")
 
 
 @dataclass
@@ -221,7 +220,8 @@ def cast(scene: _Scene, origin: tuple[float, float], headings: np.ndarray, tan_p
     k = int(first_block.max()) + 1
     order, t_k = order[:, :k], t_sorted[:, :k]  # (C, K)
 
-    z = CAMERA_HEIGHT_M + t_k[:, :, None] * tan_pitch[:, None, :]  # (C, K, P) ray height at each hit
+    finite_t = np.where(np.isfinite(t_k), t_k, 0.0)  # misses are masked below; avoid inf * 0
+    z = CAMERA_HEIGHT_M + finite_t[:, :, None] * tan_pitch[:, None, :]  # (C, K, P) ray height at each hit
     z_lo, z_hi = z_all[order][..., 0], z_all[order][..., 1]  # (C, K)
     covers = np.isfinite(t_k)[:, :, None] & (z >= z_lo[:, :, None]) & (z <= z_hi[:, :, None])  # (C, K, P)
     hit_any = covers.any(1)  # (C, P)
@@ -277,12 +277,51 @@ def render_views(scene: _Scene, vp: Viewpoint, cfg: RenderConfig) -> np.ndarray:
     return _to_uint8(views)
 
 
-def render_panorama(scene: _Scene, vp: Viewpoint, cfg: RenderConfig) -> np.ndarray:
-    """A 360° cylindrical strip of ``vp``: uint8 (pano_height, pano_width, 3), heading 0 at the left."""
-    W, H = cfg.pano_width, cfg.pano_height
-    headings = (np.arange(W) + 0.5) / W * 2 * math.pi  # (W,)
-    half = math.radians(cfg.pano_vfov_deg) / 2
-    pitch = half - (np.arange(H) + 0.5) / H * 2 * half  # (H,) top row looks up
-    tan_pitch = np.broadcast_to(np.tan(pitch), (W, H))  # (W, H)
-    pixels = cast(scene, (vp.x, vp.y), headings, tan_pitch)  # (W, H, 3)
-    return _to_uint8(pixels.transpose(1, 0, 2))  # (H, W, 3)
+def render_skybox(scene: _Scene, vp: Viewpoint, cfg: RenderConfig) -> np.ndarray:
+    """MatterSim's ``{vp}_skybox_small.jpg`` layout: six square 90° faces side by side.
+
+    Order: up, the four sides centred at headings 0°, 90°, 180°, 270° (so the side faces read as a
+    left-to-right 360° strip), down. The up/down faces continue the heading-0° face when the camera
+    is tilted up/down by 90° (their right edge points to heading 90°). Returns uint8 (S, 6·S, 3).
+    """
+    S = cfg.skybox_face
+    focal = S / 2  # 90° field of view
+    u = np.arange(S) + 0.5 - S / 2  # (S,) right of the optical axis
+    v = S / 2 - (np.arange(S) + 0.5)  # (S,) above it
+    # side faces: a level pinhole, for which one heading per column and one pitch per pixel is exact
+    sides_heading = (np.arange(SKYBOX_SIDES)[:, None] * SKYBOX_SIDE_STEP_RAD + np.arctan2(u, focal)[None, :]).reshape(-1)
+    sides_tan = np.tile(v[None, :] / np.hypot(u, focal)[:, None], (SKYBOX_SIDES, 1))  # (4·S, S)
+    sides = cast(scene, (vp.x, vp.y), sides_heading, sides_tan)  # (4·S, S, 3)
+    sides = sides.reshape(SKYBOX_SIDES, S, S, 3).transpose(2, 0, 1, 3).reshape(S, SKYBOX_SIDES * S, 3)  # (y, x, rgb)
+
+    # up/down faces: each pixel looks along its own heading; world +x = heading 90°, +y = heading 0°
+    uu, vv = np.meshgrid(u, v)  # (S, S) indexed [y, x]
+    faces = []
+    for sign in (1.0, -1.0):  # up: image top toward heading 180°; down: toward heading 0°
+        dx, dy = uu, -sign * vv  # (S, S) horizontal offset of each pixel's ray
+        heading = np.arctan2(dx, dy).reshape(-1)  # (S·S,)
+        tan = (sign * focal / np.maximum(np.hypot(dx, dy), EPS)).reshape(-1)  # (S·S,)
+        faces.append(_cast_pixels(scene, (vp.x, vp.y), heading, tan, SKYBOX_SIDES * S).reshape(S, S, 3))
+    return _to_uint8(np.concatenate([faces[0], sides, faces[1]], axis=1))  # (S, 6·S, 3)
+
+
+def _cast_pixels(scene: _Scene, origin: tuple[float, float], heading: np.ndarray, tan_pitch: np.ndarray,
+                 bins: int) -> np.ndarray:
+    """Colours of pixels with arbitrary headings (N,) and pitch tangents (N,): float RGB (N, 3).
+
+    A ray costs far more than a pixel in :func:`cast`, so pixels are grouped into ``bins`` heading
+    sectors that share one ray each (an error of at most half a sector, 0.7° for 256 bins).
+    """
+    sector = (np.floor(np.mod(heading, 2 * math.pi) / (2 * math.pi) * bins).astype(np.intp)) % bins  # (N,)
+    order = np.argsort(sector, kind="stable")  # (N,)
+    sorted_sector = sector[order]
+    counts = np.bincount(sorted_sector, minlength=bins)  # (bins,)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])  # (bins,)
+    rank = np.arange(len(order)) - starts[sorted_sector]  # (N,) slot within the sector
+    tans = np.zeros((bins, int(counts.max())))  # (bins, slots); padding looks at the horizon, unused
+    tans[sorted_sector, rank] = tan_pitch[order]
+    centres = (np.arange(bins) + 0.5) / bins * 2 * math.pi  # (bins,)
+    colours = cast(scene, origin, centres, tans)  # (bins, slots, 3)
+    out = np.empty((len(order), 3))
+    out[order] = colours[sorted_sector, rank]
+    return out

@@ -6,7 +6,7 @@
     out_dir/connectivity/scans.txt
     out_dir/r2r/R2R_{train,val_seen,val_unseen}.json
     out_dir/images/{scan}/{vp}/{view_index}.{ext}              36 views (MapGPT layout)
-    out_dir/images/{scan}/matterport_skybox_images/{vp}_skybox_small.jpg   panoramas
+    out_dir/images/{scan}/matterport_skybox_images/{vp}_skybox_small.jpg   6-face skyboxes
     out_dir/world.json                                          floor plans + the config (plots, caching)
 
 so the built-in harness, the image stores, SAP training and the agent all run on it unchanged.
@@ -37,7 +37,7 @@ from tagavlm_plugin.image_stores import SKYBOX_SUBDIR, SKYBOX_SUFFIX, ImageStore
 
 from .instructions import path_instructions
 from .layout import CAMERA_HEIGHT_M, House, generate_house
-from .render import RenderConfig, build_scene, render_panorama, render_views
+from .render import RenderConfig, build_scene, render_skybox, render_views
 
 SPLITS = ("train", "val_seen", "val_unseen")
 """Annotation files written (R2R's test split has no ground truth, so none is generated)."""
@@ -241,7 +241,7 @@ def _write_images(house: House, images_dir: Path, cfg: WorldConfig) -> None:
         vp_dir.mkdir(parents=True, exist_ok=True)
         for ix in range(NUM_VIEWS):
             Image.fromarray(views[ix]).save(vp_dir / f"{ix}.{cfg.image_ext}")
-        pano = render_panorama(scene, vp, cfg.render)  # (PH, PW, 3)
+        pano = render_skybox(scene, vp, cfg.render)  # (S, 6·S, 3)
         Image.fromarray(pano).save(sky_dir / f"{vp.image_id}{SKYBOX_SUFFIX}", quality=PANORAMA_JPEG_QUALITY)
 
 

@@ -30,15 +30,21 @@ from harness_adapters.synthetic import (
     load_world,
 )
 from harness_adapters.synthetic.layout import COLOURS, ROOM_STYLES
-from harness_adapters.synthetic.render import build_scene, render_views
+from harness_adapters.synthetic.render import CEILING_RGB, build_scene, render_skybox, render_views
 from tagavlm_plugin.config_utils import ConfigError, from_dict
 from tagavlm_plugin.constants import HORIZON_ROW, NUM_VIEWS, VIEW_STEP_RAD, VIEWS_PER_ROW
-from tagavlm_plugin.image_stores import HDF5ViewStore, ViewFolderStore, open_image_store
+from tagavlm_plugin.image_stores import (
+    SKYBOX_SUBDIR,
+    SKYBOX_SUFFIX,
+    HDF5ViewStore,
+    ViewFolderStore,
+    open_image_store,
+)
 from tests.adapters.test_builtin_candidates import _check_invariants
 
 SMALL = WorldConfig(
     seed=7, seen_houses=2, unseen_houses=1, train_paths_per_house=5, val_paths_per_house=2,
-    render=RenderConfig(view_width=32, view_height=24, pano_width=96, pano_height=24),
+    render=RenderConfig(view_width=32, view_height=24, skybox_face=24),
 )
 UP_ROW = HORIZON_ROW + 1
 
@@ -170,7 +176,7 @@ def test_images_exist_are_not_blank_and_depend_on_direction(world):
             assert np.abs(front - back).mean() > 2.0, (scan, vp, "opposite views look the same")
             assert not np.array_equal(views[HORIZON_ROW * VIEWS_PER_ROW], views[UP_ROW * VIEWS_PER_ROW])
             pano = store.panorama(scan, vp)
-            assert pano.size == (r.pano_width, r.pano_height) and np.asarray(pano, float).std() > 5.0
+            assert pano.size == (4 * r.skybox_face, r.skybox_face) and np.asarray(pano, float).std() > 5.0
 
 
 def test_view_toward_a_landmark_shows_its_colour(world):
@@ -238,7 +244,7 @@ def test_config_validation_and_cache(tmp_path):
     with pytest.raises(ConfigError, match="world.render.*vfov"):
         from_dict(WorldConfig, {"render": {"vfov": 60}}, "world")
     tiny = WorldConfig(seed=3, seen_houses=1, unseen_houses=1, train_paths_per_house=2, val_paths_per_house=1,
-                       render=RenderConfig(view_width=8, view_height=6, pano_width=16, pano_height=6))
+                       render=RenderConfig(view_width=8, view_height=6, skybox_face=6))
     first = ensure_world(tmp_path / "w", tiny)
     stamp = (tmp_path / "w" / "world.json").stat().st_mtime_ns
     assert ensure_world(tmp_path / "w", tiny) == first
@@ -262,3 +268,23 @@ def test_hdf5_export_matches_the_view_folder(world, tmp_path):
         expected = np.asarray(folder.view(scan, vp, ix))
         assert np.array_equal(np.asarray(rgb.view(scan, vp, ix)), expected)
         assert np.array_equal(np.asarray(bgr.view(scan, vp, ix)), expected[..., ::-1])
+
+
+def test_skybox_is_six_continuous_cube_faces(world):
+    house, _ = build_house(SMALL, 0)
+    scene = build_scene(house)
+    S = SMALL.render.skybox_face
+    for vp in house.viewpoints[:6]:
+        sky = render_skybox(scene, vp, SMALL.render).astype(float)  # (S, 6·S, 3)
+        assert sky.shape == (S, 6 * S, 3)
+        faces = [sky[:, k * S:(k + 1) * S] for k in range(6)]
+        # neighbouring side faces meet (their edge columns look 2 pixels apart), opposite ones do not;
+        # median, since a room corner can sit right on a seam
+        seams = [np.abs(faces[k][:, -1] - faces[k % 4 + 1][:, 0]).mean() for k in range(1, 5)]
+        opposite = [np.abs(faces[k][:, 0] - faces[(k + 1) % 4 + 1][:, 0]).mean() for k in range(1, 5)]
+        assert np.median(seams) < 0.35 * np.median(opposite), (vp.image_id, seams, opposite)
+        # up sees mostly ceiling, down mostly floor
+        ceiling = (np.abs(faces[0] - np.asarray(CEILING_RGB)) < 40).all(-1).mean()
+        assert ceiling > 0.5 and (np.abs(faces[5] - np.asarray(CEILING_RGB)) < 40).all(-1).mean() < 0.05
+    stored = Image.open(next((world.images_dir / world.scans["train"][0] / SKYBOX_SUBDIR).glob(f"*{SKYBOX_SUFFIX}")))
+    assert stored.size == (6 * S, S)
