@@ -59,6 +59,11 @@ TRAINER_STATE_FILENAME = "trainer_state.json"
 METRICS_FILENAME = "metrics.jsonl"
 CONFIG_FILENAME = "config.yaml"
 
+STAR_BIAS_SUFFIX = ".star_proj.bias"
+"""STAR's ``Linear(1, H)`` bias adds the same constant to every score of a row, so softmax cancels
+it: it can never receive a gradient. It is always frozen (DDP would otherwise fail on a parameter
+without gradient, and AdamW would carry state for nothing)."""
+
 NO_DECAY_PARTS = ("star", "image_newline")
 """Parts whose parameters are never weight-decayed (besides every bias and norm weight)."""
 
@@ -80,13 +85,15 @@ def parameter_part(name: str) -> str:
 
 
 def apply_trainable(model: torch.nn.Module, parts: Iterable[str]) -> dict[str, int]:
-    """Freeze everything outside ``parts``; returns trainable parameter counts per part."""
+    """Freeze everything outside ``parts`` (and STAR's softmax-invariant bias); returns trainable
+    parameter counts per part."""
     parts = set(parts)
     counts: dict[str, int] = {}
     for name, param in model.named_parameters():
         part = parameter_part(name)
-        param.requires_grad_(part in parts)
-        if part in parts:
+        trainable = part in parts and not name.endswith(STAR_BIAS_SUFFIX)
+        param.requires_grad_(trainable)
+        if trainable:
             counts[part] = counts.get(part, 0) + param.numel()
     missing = parts - set(counts)
     if missing:
@@ -162,6 +169,11 @@ def checkpoint_dirs(output_dir: Path) -> list[Path]:
     return sorted(found, key=lambda p: int(p.name[len(CHECKPOINT_PREFIX):]))
 
 
+def _cpu_only() -> bool:
+    """No accelerator device: accelerate must then be told to run (and distribute, with gloo) on CPU."""
+    return not torch.accelerator.is_available()
+
+
 def _resolve_mixed_precision(choice: str) -> str:
     if choice != "auto":
         return choice
@@ -192,6 +204,7 @@ class SapRecipe:
         dist = self.config.distributed
         strategy = dist.strategy
         kwargs: dict[str, Any] = {
+            "cpu": _cpu_only(),
             "mixed_precision": _resolve_mixed_precision(dist.mixed_precision),
             "gradient_accumulation_steps": accumulation,
             # The recipe steps the scheduler once per optimizer step itself; accelerate's default
@@ -268,7 +281,7 @@ class SapRecipe:
         from accelerate.utils import set_seed
 
         cfg = self.config
-        world_size = PartialState().num_processes
+        world_size = PartialState(cpu=_cpu_only()).num_processes
         accumulation = cfg.resolve_accumulation(world_size)
         if cfg.validation.every_steps and cfg.distributed.strategy == "fsdp":
             raise ConfigError("validation.every_steps: inline validation needs whole weights on one process; "

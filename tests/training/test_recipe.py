@@ -94,9 +94,10 @@ def test_trainable_parts_freeze_siglip_and_cover_every_parameter():
     assert set(counts) == set(DEFAULT_TRAINABLE)
     for name, param in model.named_parameters():
         part = parameter_part(name)
-        assert param.requires_grad == (part != "vision_tower"), name
-    star = [n for n, _ in model.named_parameters() if parameter_part(n) == "star"]
-    assert len(star) == 2 * model.config.text_config.num_hidden_layers  # weight + bias per layer
+        softmax_invariant = name.endswith(".star_proj.bias")  # never gets a gradient: frozen
+        assert param.requires_grad == (part != "vision_tower" and not softmax_invariant), name
+    star = [n for n, p in model.named_parameters() if parameter_part(n) == "star" and p.requires_grad]
+    assert len(star) == model.config.text_config.num_hidden_layers  # one STAR weight per layer
     only_star = apply_trainable(model, ["star"])
     assert set(only_star) == {"star"}
     with pytest.raises(ValueError, match="belongs to no known part"):
@@ -119,7 +120,7 @@ def test_overfit_then_the_agent_walks_the_labelled_actions(tmp_path, sap_dir, vi
             recipe.setup()
             assert recipe.plan.accumulation_steps == 2
             frozen = {n: p.detach().clone() for n, p in recipe.model.named_parameters() if not p.requires_grad}
-            assert frozen and all(parameter_part(n) == "vision_tower" for n in frozen)
+            assert frozen and all(parameter_part(n) == "vision_tower" or n.endswith(".star_proj.bias") for n in frozen)
             recipe.train()
             after = dict(recipe.model.named_parameters())
             assert all(torch.equal(frozen[n], after[n]) for n in frozen)  # SigLIP untouched
