@@ -1,0 +1,482 @@
+"""The embedded end-to-end demo (``tagavlm demo``, what ``make demo`` runs).
+
+On a machine with no Matterport data and no GPU it shows the whole system working, in phases:
+
+1. **world**: the synthetic house world (:mod:`harness_adapters.synthetic`) in the real
+   connectivity / R2R / image-store formats;
+2. **sap**: SAP samples of its ``train`` split (:mod:`harness_adapters.builtin.sap_builder`);
+3. **tokenizer**: a small byte-level BPE trained on the world's instructions and prompts
+   (:func:`tagavlm_plugin.tokenization.train_tiny_tokenizer`);
+4. **train**: the tiny TagaVLM and its no-STAR ablation, each trained the same way through the SAP
+   recipe (:class:`tagavlm_plugin.training.recipe.SapRecipe`, called in-process), with the vision
+   tower trainable since nothing is pretrained;
+5. **eval**: both models and the ``random`` / ``stop`` / ``shortest`` baselines on synthetic
+   ``val_unseen`` through the built-in harness (:func:`harness_adapters.builtin.evaluate.run_evaluation`);
+6. **report**: one table (printed), ``metrics.json``, ``table.md``, a bar chart, top-down maps of a
+   few episodes and ``report.html`` (:mod:`harness_adapters.report`, :mod:`harness_adapters.plotting`).
+
+Every expensive product is cached under the cache folder (``--cache``, ``$TAGAVLM_CACHE`` or
+``.cache/demo``) in a sub-folder named by the hash of everything that determines it, so a second
+run with the same config only evaluates, and a changed field retrains exactly what it affects.
+
+    tagavlm demo                                  # the preset (eval_configs/demo.yaml)
+    tagavlm demo --set train.max_steps=20 --set world.seen_houses=2   # a quick look
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from tagavlm_plugin.config_utils import ConfigError, load_config, to_dict
+from tagavlm_plugin.prompt import PromptConfig
+
+from harness_adapters.synthetic.render import RenderConfig
+from harness_adapters.synthetic.world import WorldConfig
+
+DEFAULT_DEMO_CONFIG = Path("eval_configs/demo.yaml")
+"""The shipped demo preset; its values equal the defaults of :class:`DemoConfig`."""
+CACHE_ENV = "TAGAVLM_CACHE"
+DEFAULT_CACHE_DIR = Path(".cache/demo")
+DEFAULT_OUTPUT_DIR = Path("runs/demo")
+EVAL_SPLIT = "val_unseen"
+"""The demo reports on houses never seen in training, like R2R's val unseen."""
+BASELINES = ("random", "stop", "shortest")
+MODEL_VARIANTS = ("tagavlm", "tagavlm_no_star")
+"""Agent names in the table: the full model and the same model trained without STAR-Att."""
+DONE_FILE = "demo_done.json"
+"""Written into a cache entry when it is complete; an entry without it is rebuilt."""
+HASH_CHARS = 12
+TOKENIZER_PROMPT_SAMPLES = 400
+"""SAP samples whose full prompt text is added to the tokenizer's training text (the system prompt
+and the node markup then become a few tokens each); instructions are all added."""
+ALL_TRAINABLE = ["vision_tower", "projector", "image_newline", "llm", "star"]
+"""Nothing is pretrained in the demo, so every part is trained (the paper freezes SigLIP)."""
+
+
+# --------------------------------------------------------------------------- config
+@dataclass
+class DemoModelSection:
+    """The tiny TagaVLM: fields of ``tagavlm_plugin.presets.tiny_config``."""
+
+    vocab_size: int = 1024
+    """Size of the BPE trained on the world's text (ChatML specials and ``<image>`` included)."""
+    vision: dict[str, Any] = field(default_factory=lambda: {
+        "hidden_size": 64, "intermediate_size": 128, "num_hidden_layers": 3, "num_attention_heads": 4,
+        "image_size": 48, "patch_size": 8,
+    })
+    """SigLIP overrides (``presets.TINY_VISION``): 48 px images, 6x6 patch grid."""
+    text: dict[str, Any] = field(default_factory=lambda: {
+        "hidden_size": 128, "intermediate_size": 256, "num_hidden_layers": 3, "num_attention_heads": 4,
+        "num_key_value_heads": 2, "max_position_embeddings": 4096,
+    })
+    """Qwen2 overrides (``presets.TINY_TEXT``); ``vocab_size`` comes from the tokenizer."""
+    pool_stride: int = 2
+    """6x6 grid pooled with stride 2 -> 3x3 + newline = 10 visual tokens per node image."""
+    star_init: str = "zero"
+    """STAR starts as the plain model (``zero``) or from N(0, 0.02) (``normal``)."""
+
+    def __post_init__(self) -> None:
+        if self.vocab_size < 300:
+            raise ConfigError(f"model.vocab_size: must be >= 300 (256 bytes + specials), got {self.vocab_size}")
+        if self.pool_stride < 1:
+            raise ConfigError(f"model.pool_stride: must be >= 1, got {self.pool_stride}")
+        for key in ("vocab_size", "image_token_id"):
+            if key in self.text:
+                raise ConfigError(f"model.text.{key}: set by the tokenizer, not by the config")
+
+
+@dataclass
+class DemoTrainSection:
+    """The SAP recipe's optimisation for both model variants (``training.config.TrainConfig``)."""
+
+    max_steps: int = 600
+    lr: float = 1e-3
+    """Much larger than the paper's 1e-5: training from scratch, not fine-tuning."""
+    warmup_ratio: float = 0.05
+    weight_decay: float = 0.01
+    effective_batch_size: int = 16
+    per_device_batch_size: int = 16
+    seed: int = 0
+    num_workers: int = 1
+    """Background threads that collate the next step while the model trains."""
+
+    def __post_init__(self) -> None:
+        if self.max_steps < 1:
+            raise ConfigError(f"train.max_steps: must be >= 1, got {self.max_steps}")
+        if not self.lr > 0:
+            raise ConfigError(f"train.lr: must be > 0, got {self.lr}")
+        if self.effective_batch_size % self.per_device_batch_size:
+            raise ConfigError(
+                f"train.effective_batch_size: {self.effective_batch_size} is not a multiple of "
+                f"train.per_device_batch_size ({self.per_device_batch_size})")
+
+
+@dataclass
+class DemoEvalSection:
+    """Evaluation on synthetic ``val_unseen`` and the report."""
+
+    baselines: list[str] = field(default_factory=lambda: list(BASELINES))
+    """Baseline agents of the built-in harness shown next to TagaVLM."""
+    no_star_ablation: bool = True
+    """Also train and evaluate the model without STAR-Att."""
+    max_episodes: int | None = None
+    """Evaluate only the first N episodes (``null``: the whole split)."""
+    batch_size: int = 8
+    """Episodes stepped together (does not change results)."""
+    plot_episodes: int = 4
+    """Episode maps in the report (picked to show successes, failures and backtracking)."""
+    seed: int = 0
+    """Seed of the random baseline."""
+
+    def __post_init__(self) -> None:
+        unknown = [b for b in self.baselines if b not in BASELINES]
+        if unknown:
+            raise ConfigError(f"eval.baselines: unknown baseline {unknown[0]!r} (choose from {', '.join(BASELINES)})")
+        if self.max_episodes is not None and self.max_episodes < 1:
+            raise ConfigError(f"eval.max_episodes: must be >= 1 or null, got {self.max_episodes}")
+        if self.plot_episodes < 0:
+            raise ConfigError(f"eval.plot_episodes: must be >= 0, got {self.plot_episodes}")
+
+
+def _default_world() -> WorldConfig:
+    return WorldConfig(seed=0, seen_houses=12, unseen_houses=8, train_paths_per_house=16, val_paths_per_house=6,
+                       render=RenderConfig())
+
+
+@dataclass
+class DemoConfig:
+    """Everything ``tagavlm demo`` does (``eval_configs/demo.yaml``; ``--set key=value``)."""
+
+    world: WorldConfig = field(default_factory=_default_world)
+    """The synthetic world (``harness_adapters.synthetic.WorldConfig``)."""
+    model: DemoModelSection = field(default_factory=DemoModelSection)
+    train: DemoTrainSection = field(default_factory=DemoTrainSection)
+    eval: DemoEvalSection = field(default_factory=DemoEvalSection)
+    prompt: PromptConfig = field(default_factory=PromptConfig)
+    """INP variant, shared by training and the agent (the same builder makes both prompts)."""
+    cache_dir: Path | None = None
+    """World, samples, tokenizer and checkpoints; default ``$TAGAVLM_CACHE`` or ``.cache/demo``."""
+    output_dir: Path = DEFAULT_OUTPUT_DIR
+    """Evaluation runs (``runs/{agent}``) and the report (``report/``)."""
+
+    def resolved_cache_dir(self) -> Path:
+        if self.cache_dir is not None:
+            return Path(self.cache_dir)
+        env = os.environ.get(CACHE_ENV)
+        return Path(env) if env else DEFAULT_CACHE_DIR
+
+
+def load_demo_config(path: str | os.PathLike | None = None, overrides: list[str] | None = None,
+                     cache_dir: Path | None = None, output_dir: Path | None = None) -> DemoConfig:
+    """The demo config from an optional YAML file, ``key=value`` overrides, and the CLI folders."""
+    base: dict[str, Any] = {}
+    if cache_dir is not None:
+        base["cache_dir"] = str(cache_dir)
+    if output_dir is not None:
+        base["output_dir"] = str(output_dir)
+    return load_config(DemoConfig, path, overrides, base=base)
+
+
+def _hash(payload: Any) -> str:
+    text = json.dumps(payload, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:HASH_CHARS]
+
+
+# --------------------------------------------------------------------------- result
+@dataclass
+class DemoResult:
+    """What :func:`run_demo` produced."""
+
+    metrics: dict[str, dict[str, Any]]
+    """Agent name -> the harness's metrics.json (DUET keys, rates x100)."""
+    table_markdown: str
+    report: Any
+    """:class:`harness_adapters.report.ReportPaths`."""
+    timings: dict[str, float]
+    """Seconds per phase (cached phases take almost none)."""
+    cached: dict[str, bool]
+    """Phase -> whether its product came from the cache."""
+    checkpoints: dict[str, Path]
+
+
+Log = Callable[[str], None]
+
+
+def _stderr_log(message: str) -> None:
+    print(f"[demo] {message}", file=sys.stderr, flush=True)
+
+
+def _is_done(folder: Path) -> bool:
+    return (folder / DONE_FILE).is_file()
+
+
+def _mark_done(folder: Path, info: dict[str, Any]) -> None:
+    (folder / DONE_FILE).write_text(json.dumps(info, indent=2, default=str) + "\n", encoding="utf-8")
+
+
+def _fresh(folder: Path) -> Path:
+    """An empty folder at ``folder`` (a half-built cache entry from a killed run is removed)."""
+    if folder.exists():
+        shutil.rmtree(folder)
+    folder.mkdir(parents=True)
+    return folder
+
+
+# --------------------------------------------------------------------------- phases
+def ensure_world_cached(cfg: DemoConfig, cache: Path) -> Any:
+    """The world of ``cfg.world`` under ``cache/world/{fingerprint}`` (generated when missing)."""
+    from harness_adapters.synthetic.world import ensure_world
+
+    return ensure_world(cache / "world" / cfg.world.fingerprint(), cfg.world)
+
+
+def ensure_sap_samples(world: Any, cache: Path) -> tuple[Path, bool]:
+    """SAP samples of the world's ``train`` split; ``(folder, was_cached)``."""
+    from harness_adapters.builtin.sap_builder import SapBuildConfig, build_sap, r2r_split_source
+
+    folder = cache / "sap" / world.fingerprint
+    if _is_done(folder):
+        return folder, True
+    _fresh(folder)
+    report = build_sap(SapBuildConfig(sources=(r2r_split_source(world.root, "train"),)), folder)
+    _mark_done(folder, dataclasses.asdict(report))
+    return folder, False
+
+
+def tokenizer_texts(world: Any, sap_folder: Path, prompt: PromptConfig) -> list[str]:
+    """Training text of the demo tokenizer: every train instruction, plus the prompts of the first
+    :data:`TOKENIZER_PROMPT_SAMPLES` SAP samples (built by the shared prompt builder) and their answers."""
+    from tagavlm_plugin.training.dataset import SapDataset
+
+    items = json.loads(world.annotation_file("train").read_text(encoding="utf-8"))
+    texts = [instruction for item in items for instruction in item["instructions"]]
+    dataset = SapDataset([sap_folder], prompt)
+    try:
+        for index in range(min(len(dataset), TOKENIZER_PROMPT_SAMPLES)):
+            example = dataset[index]
+            texts.append(example.prompt.text + example.answer)
+    finally:
+        dataset.close()
+    return texts
+
+
+def ensure_tokenizer(cfg: DemoConfig, world: Any, sap_folder: Path, cache: Path) -> tuple[Path, bool]:
+    """The BPE of the demo, saved with ``save_pretrained``; ``(folder, was_cached)``."""
+    from tagavlm_plugin.tokenization import train_tiny_tokenizer
+
+    key = _hash({"world": world.fingerprint, "vocab": cfg.model.vocab_size, "prompt": to_dict(cfg.prompt),
+                 "samples": TOKENIZER_PROMPT_SAMPLES})
+    folder = cache / "tokenizer" / key
+    if _is_done(folder):
+        return folder, True
+    _fresh(folder)
+    tokenizer = train_tiny_tokenizer(tokenizer_texts(world, sap_folder, cfg.prompt), vocab_size=cfg.model.vocab_size)
+    tokenizer.save_pretrained(str(folder))
+    _mark_done(folder, {"vocab_size": len(tokenizer)})
+    return folder, False
+
+
+def train_config(cfg: DemoConfig, variant: str, world: Any, sap_folder: Path, tokenizer: Path,
+                 output_dir: Path) -> Any:
+    """The :class:`~tagavlm_plugin.training.config.TrainConfig` of one model variant."""
+    from tagavlm_plugin.training.config import (
+        BatchSection, CheckpointSection, DataSection, LoggingSection, ModelSection, OptimSection, TrainConfig,
+    )
+
+    if variant not in MODEL_VARIANTS:
+        raise ValueError(f"unknown model variant {variant!r} (expected one of {MODEL_VARIANTS})")
+    m, t = cfg.model, cfg.train
+    overrides: dict[str, Any] = {
+        "vision": dict(m.vision), "text": dict(m.text), "pool_stride": m.pool_stride, "star_init": m.star_init,
+        "vision_trainable": True, "star_enabled": variant == "tagavlm",
+    }
+    trainable = [p for p in ALL_TRAINABLE if p != "star" or variant == "tagavlm"]
+    return TrainConfig(
+        max_steps=t.max_steps,
+        seed=t.seed,
+        model=ModelSection(preset="tiny", preset_overrides=overrides, tokenizer=tokenizer, trainable=trainable),
+        data=DataSection(train=[sap_folder], image_store=world.image_store_config(cache_size=4096),
+                         prompt=cfg.prompt, num_workers=t.num_workers),
+        optim=OptimSection(lr=t.lr, warmup_ratio=t.warmup_ratio, weight_decay=t.weight_decay),
+        batch=BatchSection(effective_batch_size=t.effective_batch_size,
+                           per_device_batch_size=t.per_device_batch_size),
+        checkpoint=CheckpointSection(output_dir=output_dir, save_every_steps=0, keep_last=1, resume="never"),
+        logging=LoggingSection(log_every_steps=max(1, t.max_steps // 20), progress_bar=True),
+    )
+
+
+def train_key(cfg: DemoConfig, variant: str, world: Any, tokenizer: Path) -> str:
+    """Cache key of a trained model: everything that changes its weights."""
+    return _hash({"variant": variant, "world": world.fingerprint, "tokenizer": tokenizer.name,
+                  "model": to_dict(cfg.model), "train": to_dict(cfg.train), "prompt": to_dict(cfg.prompt)})
+
+
+def ensure_trained(cfg: DemoConfig, variant: str, world: Any, sap_folder: Path, tokenizer: Path, cache: Path,
+                   retrain: bool = False) -> tuple[Path, bool]:
+    """Train ``variant`` (or reuse its cached checkpoint); ``(checkpoint folder, was_cached)``."""
+    from tagavlm_plugin.training.recipe import FINAL_DIRNAME, SapRecipe
+
+    run_dir = cache / "train" / f"{variant}-{train_key(cfg, variant, world, tokenizer)}"
+    final = run_dir / FINAL_DIRNAME
+    if _is_done(run_dir) and not retrain:
+        return final, True
+    _fresh(run_dir)
+    recipe = SapRecipe(train_config(cfg, variant, world, sap_folder, tokenizer, run_dir))
+    started = time.perf_counter()
+    try:
+        recipe.setup()
+        recipe.train()
+    finally:
+        recipe.cleanup()
+    _mark_done(run_dir, {"seconds": time.perf_counter() - started, "steps": cfg.train.max_steps})
+    return final, False
+
+
+def evaluate_agent(cfg: DemoConfig, agent: str, world: Any, output: Path,
+                   agent_options: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Run ``agent`` on synthetic val_unseen into ``output`` (a fresh folder); its metrics.json."""
+    import io
+
+    from harness_adapters.builtin.evaluate import EvalConfig, run_evaluation
+
+    if output.exists():
+        shutil.rmtree(output)  # checkpoints may have changed; evaluation is cheap next to training
+    eval_cfg = EvalConfig(
+        agent=agent, split=EVAL_SPLIT, data_dir=world.root, output=output, batch_size=cfg.eval.batch_size,
+        max_episodes=cfg.eval.max_episodes, seed=cfg.eval.seed, agent_options=dict(agent_options or {}),
+        progress=True,
+    )
+    outcome = run_evaluation(eval_cfg, stream=io.StringIO())
+    if outcome.metrics is None:
+        raise RuntimeError(f"evaluation of {agent} on {EVAL_SPLIT} produced no metrics (no ground truth?)")
+    return outcome.metrics
+
+
+def tagavlm_agent_options(cfg: DemoConfig, checkpoint: Path, world: Any) -> dict[str, Any]:
+    """``agent_options`` of the built-in harness's ``tagavlm`` agent for a demo checkpoint."""
+    return {
+        "checkpoint": str(checkpoint),
+        "image_store": to_dict(world.image_store_config(cache_size=4096)),
+        "prompt": to_dict(cfg.prompt),
+        "batch_size": cfg.eval.batch_size,
+        "device": "cpu",
+    }
+
+
+def pick_episodes(results_path: Path, count: int) -> list[str]:
+    """Episodes worth a picture: alternately a success and a failure, those with a backtrack first."""
+    from harness_adapters.plotting import agent_hops, nested_path, read_results
+
+    if count == 0:
+        return []
+    records = read_results(results_path)
+
+    def backtracks(record: dict) -> int:
+        return sum(h.backtrack for h in agent_hops(nested_path(record["trajectory"])))
+
+    def succeeded(record: dict) -> bool:
+        return bool(record.get("metrics", {}).get("success"))
+
+    ranked = sorted(records, key=lambda r: -backtracks(r))  # stable: file order within ties
+    wins = [r for r in ranked if succeeded(r)]
+    losses = [r for r in ranked if not succeeded(r)]
+    chosen: list[str] = []
+    while len(chosen) < count and (wins or losses):
+        for pool in (wins, losses):
+            if pool and len(chosen) < count:
+                chosen.append(pool.pop(0)["instr_id"])
+    return chosen
+
+
+def write_demo_report(cfg: DemoConfig, world: Any, metrics: dict[str, dict[str, Any]], runs: Path,
+                      extra: dict[str, Any]) -> Any:
+    """The report folder from the evaluation runs (episode maps of the full model)."""
+    from harness_adapters.builtin.evaluate import RESULTS_FILE
+    from harness_adapters.plotting import plot_results
+    from harness_adapters.report import REPORT_FILES, write_report
+
+    folder = Path(cfg.output_dir) / "report"
+    episodes_dir = folder / REPORT_FILES["episodes"]
+    if episodes_dir.exists():
+        shutil.rmtree(episodes_dir)
+    shown = "tagavlm" if "tagavlm" in metrics else next(iter(metrics))
+    results = runs / shown / RESULTS_FILE
+    chosen = pick_episodes(results, cfg.eval.plot_episodes)
+    pngs = plot_results(results, world.root, episodes_dir, split=EVAL_SPLIT, instr_ids=chosen) if chosen else []
+    captions = [f"{shown}: episode {p.stem}" for p in pngs]
+    notes = [
+        f"Synthetic world {world.fingerprint}: {len(world.scans['train'])} training houses, "
+        f"{len(world.scans[EVAL_SPLIT])} unseen evaluation houses, {metrics[shown]['episodes']} "
+        f"{EVAL_SPLIT} episodes. Rates x100, lengths in metres.",
+    ]
+    return write_report(folder, metrics, list(zip(pngs, captions)), title="TagaVLM demo: synthetic val_unseen",
+                        notes=notes, extra=extra)
+
+
+def run_demo(cfg: DemoConfig, retrain: bool = False, log: Log = _stderr_log) -> DemoResult:
+    """All phases of the demo (see the module docstring); cached products are reused."""
+    from harness_adapters.report import markdown_table, table_row
+
+    cache = cfg.resolved_cache_dir()
+    runs = Path(cfg.output_dir) / "runs"
+    timings: dict[str, float] = {}
+    cached: dict[str, bool] = {}
+
+    def phase(name: str, message: str):
+        log(message)
+        return name, time.perf_counter()
+
+    name, t0 = phase("world", f"world: {cfg.world.seen_houses} seen + {cfg.world.unseen_houses} unseen houses "
+                              f"(cache {cache})")
+    world_was_cached = (cache / "world" / cfg.world.fingerprint() / "world.json").is_file()
+    world = ensure_world_cached(cfg, cache)
+    timings[name], cached[name] = time.perf_counter() - t0, world_was_cached
+
+    name, t0 = phase("sap", f"sap: samples of {world.num_paths['train']} train paths")
+    sap_folder, cached[name] = ensure_sap_samples(world, cache)
+    timings[name] = time.perf_counter() - t0
+
+    name, t0 = phase("tokenizer", f"tokenizer: BPE with {cfg.model.vocab_size} entries")
+    tokenizer, cached[name] = ensure_tokenizer(cfg, world, sap_folder, cache)
+    timings[name] = time.perf_counter() - t0
+
+    variants = [v for v in MODEL_VARIANTS if v == "tagavlm" or cfg.eval.no_star_ablation]
+    checkpoints: dict[str, Path] = {}
+    for variant in variants:
+        name, t0 = phase(f"train_{variant}", f"train: {variant}, {cfg.train.max_steps} steps of "
+                                             f"{cfg.train.effective_batch_size} samples")
+        checkpoints[variant], cached[name] = ensure_trained(cfg, variant, world, sap_folder, tokenizer, cache, retrain)
+        timings[name] = time.perf_counter() - t0
+
+    metrics: dict[str, dict[str, Any]] = {}
+    for agent in [*variants, *cfg.eval.baselines]:
+        name, t0 = phase(f"eval_{agent}", f"eval: {agent} on {EVAL_SPLIT}")
+        if agent in checkpoints:
+            options = tagavlm_agent_options(cfg, checkpoints[agent], world)
+            metrics[agent] = evaluate_agent(cfg, "tagavlm", world, runs / agent, options)
+        else:
+            metrics[agent] = evaluate_agent(cfg, agent, world, runs / agent)
+        timings[name] = time.perf_counter() - t0
+
+    name, t0 = phase("report", f"report: {Path(cfg.output_dir) / 'report'}")
+    extra = {"config": to_dict(cfg), "world_fingerprint": world.fingerprint, "timings_s": timings,
+             "cached": cached, "checkpoints": {k: str(v) for k, v in checkpoints.items()}}
+    report = write_demo_report(cfg, world, metrics, runs, extra)
+    timings[name] = time.perf_counter() - t0
+    table = markdown_table({agent: table_row(m, source=f"metrics of {agent}") for agent, m in metrics.items()})
+    return DemoResult(metrics=metrics, table_markdown=table, report=report, timings=timings, cached=cached,
+                      checkpoints=checkpoints)
+
+
+__all__ = [
+    "DEFAULT_DEMO_CONFIG", "DemoConfig", "DemoEvalSection", "DemoModelSection", "DemoResult", "DemoTrainSection",
+    "ensure_trained", "load_demo_config", "pick_episodes", "run_demo", "train_config",
+]

@@ -1,0 +1,118 @@
+"""The embedded demo: config loading and cache keys, and a reduced end-to-end run (a few houses, a
+couple of training steps) that writes the whole report, then reruns from the cache."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from harness_adapters.demo import (
+    DEFAULT_DEMO_CONFIG,
+    MODEL_VARIANTS,
+    DemoConfig,
+    load_demo_config,
+    pick_episodes,
+    run_demo,
+    train_key,
+)
+from tagavlm_plugin.config_utils import ConfigError, to_dict
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+REDUCED = [
+    "world.seen_houses=2", "world.unseen_houses=1", "world.train_paths_per_house=3",
+    "world.val_paths_per_house=2", "world.rooms_per_house=[3, 4]",
+    "model.vocab_size=400",
+    "model.vision={hidden_size: 16, intermediate_size: 32, num_hidden_layers: 2, num_attention_heads: 2, "
+    "image_size: 32, patch_size: 8}",
+    "model.text={hidden_size: 32, intermediate_size: 64, num_hidden_layers: 1, num_attention_heads: 2, "
+    "num_key_value_heads: 1, max_position_embeddings: 2048}",
+    "train.max_steps=2", "train.effective_batch_size=4", "train.per_device_batch_size=4", "train.num_workers=0",
+    "eval.max_episodes=4", "eval.plot_episodes=2",
+]
+"""A demo small enough for CI: 3 houses, 2 optimizer steps per model, 4 evaluation episodes."""
+
+
+class _World:
+    fingerprint = "abc"
+
+
+def test_shipped_preset_equals_the_code_defaults():
+    path = REPO_ROOT / DEFAULT_DEMO_CONFIG
+    assert path.read_text().splitlines()[0] == f"# tagavlm demo --config {DEFAULT_DEMO_CONFIG.as_posix()}"
+    assert to_dict(load_demo_config(path)) == to_dict(DemoConfig())
+
+
+def test_bad_demo_fields_are_named():
+    with pytest.raises(ConfigError, match="train.max_step"):
+        load_demo_config(None, ["train.max_step=3"])
+    with pytest.raises(ConfigError, match="eval.baselines"):
+        load_demo_config(None, ["eval.baselines=[oracle]"])
+    with pytest.raises(ConfigError, match="model.text.vocab_size"):
+        load_demo_config(None, ["model.text={vocab_size: 10}"])
+    with pytest.raises(ConfigError, match="world"):
+        load_demo_config(None, ["world.path_nodes=[1, 1]"])
+
+
+def test_train_cache_key_follows_what_changes_the_weights():
+    base = DemoConfig()
+    tok = Path("tok/0123")
+    key = train_key(base, "tagavlm", _World(), tok)
+    assert key == train_key(DemoConfig(), "tagavlm", _World(), tok)
+    assert key != train_key(base, "tagavlm_no_star", _World(), tok)
+    assert key != train_key(load_demo_config(None, ["train.lr=0.5"]), "tagavlm", _World(), tok)
+    assert key != train_key(base, "tagavlm", _World(), Path("tok/other"))
+    # evaluation and output settings do not retrain
+    assert key == train_key(load_demo_config(None, ["eval.max_episodes=3", "output_dir=/x"]), "tagavlm", _World(), tok)
+
+
+def test_pick_episodes_mixes_successes_failures_and_backtracking(tmp_path):
+    lines = [
+        {"instr_id": "1_0", "trajectory": [["a"], ["b"]], "metrics": {"success": 1.0}},
+        {"instr_id": "2_0", "trajectory": [["a"], ["b"], ["a"]], "metrics": {"success": 0.0}},
+        {"instr_id": "3_0", "trajectory": [["a"], ["b"], ["a", "c"]], "metrics": {"success": 1.0}},
+        {"instr_id": "4_0", "trajectory": [["a"]], "metrics": {"success": 0.0}},
+    ]
+    path = tmp_path / "results.jsonl"
+    path.write_text("".join(json.dumps(line) + "\n" for line in lines))
+    assert pick_episodes(path, 3) == ["3_0", "2_0", "1_0"]
+    assert pick_episodes(path, 10) == ["3_0", "2_0", "1_0", "4_0"]
+    assert pick_episodes(path, 0) == []
+
+
+def test_reduced_demo_end_to_end_then_from_cache(tmp_path):
+    from tests.adapters.test_plotting import assert_not_blank
+
+    pytest.importorskip("matplotlib")
+    cfg = load_demo_config(None, REDUCED, cache_dir=tmp_path / "cache", output_dir=tmp_path / "out")
+    first = run_demo(cfg, log=lambda message: None)
+
+    agents = [*MODEL_VARIANTS, "random", "stop", "shortest"]
+    assert list(first.metrics) == agents
+    assert first.metrics["shortest"]["sr"] == 100.0 and first.metrics["stop"]["lengths"] == 0.0
+    for agent in agents:
+        assert first.metrics[agent]["episodes"] == 4
+    lines = first.table_markdown.splitlines()
+    assert [line.split("|")[1].strip() for line in lines[2:]] == agents
+    assert not any(first.cached.values()), first.cached
+
+    report = first.report
+    saved = json.loads(report.metrics_json.read_text())
+    assert set(saved["table"]) == set(agents) and saved["run"]["world_fingerprint"]
+    assert "| tagavlm " in report.table_md.read_text()
+    assert_not_blank(report.bars_png, (400, 300))
+    assert len(report.episode_pngs) == 2
+    for png in report.episode_pngs:
+        assert_not_blank(png, (600, 600))
+    page = report.html.read_text()
+    assert all(f'src="episodes/{p.name}"' in page for p in report.episode_pngs)
+    for variant in MODEL_VARIANTS:
+        assert (first.checkpoints[variant] / "config.json").is_file()
+
+    second = run_demo(cfg, log=lambda message: None)
+    assert all(second.cached.values()), second.cached
+    assert second.checkpoints == first.checkpoints
+    for agent in agents:  # evaluation is deterministic, so the cached models score the same
+        assert second.metrics[agent]["sr"] == first.metrics[agent]["sr"]
+        assert second.metrics[agent]["nDTW"] == pytest.approx(first.metrics[agent]["nDTW"])
