@@ -39,6 +39,9 @@ class ModelSection:
     """Name of a randomly initialised architecture from ``tagavlm_plugin.presets`` (tests, demos)."""
     preset_overrides: dict[str, Any] = field(default_factory=dict)
     """Config fields changed on top of ``preset`` (e.g. ``{num_hidden_layers: 2}``)."""
+    checkpoint_overrides: dict[str, Any] = field(default_factory=dict)
+    """``TagaVLMConfig`` fields changed on top of ``init_from``'s ``config.json`` (e.g.
+    ``{star_enabled: false}`` trains the no-STAR ablation from a checkpoint that has STAR weights)."""
     tokenizer: Path | None = None
     """Tokenizer folder; defaults to the one saved next to ``init_from`` (required with ``preset``)."""
     trainable: list[str] = field(default_factory=lambda: list(DEFAULT_TRAINABLE))
@@ -51,6 +54,8 @@ class ModelSection:
             raise ConfigError("model: set exactly one of model.init_from (a checkpoint) or model.preset")
         if self.preset_overrides and self.preset is None:
             raise ConfigError("model.preset_overrides: only allowed together with model.preset")
+        if self.checkpoint_overrides and self.init_from is None:
+            raise ConfigError("model.checkpoint_overrides: only allowed together with model.init_from")
         unknown = [p for p in self.trainable if p not in TRAINABLE_PARTS]
         if unknown:
             raise ConfigError(f"model.trainable: unknown part {unknown[0]!r} (choose from {', '.join(TRAINABLE_PARTS)})")

@@ -273,7 +273,20 @@ class SapRecipe:
             return TagaVLMForConditionalGeneration(model_config)
         if not (Path(m.init_from) / "config.json").is_file():
             raise ConfigError(f"model.init_from: no checkpoint (config.json) in {m.init_from}")
-        return TagaVLMForConditionalGeneration.from_pretrained(str(m.init_from), dtype=torch.float32)
+        from ..configuration import TagaVLMConfig
+
+        model_config = TagaVLMConfig.from_pretrained(str(m.init_from))
+        for key, value in m.checkpoint_overrides.items():
+            if not hasattr(model_config, key):
+                raise ConfigError(f"model.checkpoint_overrides.{key}: not a TagaVLMConfig field")
+            setattr(model_config, key, value)
+        try:
+            model_config._validate_tagavlm_fields()
+        except ValueError as exc:
+            raise ConfigError(f"model.checkpoint_overrides: {exc}") from None
+        # Master weights in float32 whatever the checkpoint stores; mixed precision is autocast.
+        return TagaVLMForConditionalGeneration.from_pretrained(str(m.init_from), config=model_config,
+                                                               dtype=torch.float32)
 
     def setup(self) -> None:
         """Build engine, model, optimizer, schedule and data; resume from the newest checkpoint."""

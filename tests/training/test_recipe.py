@@ -11,6 +11,7 @@ import torch
 
 from harness_adapters.builtin.env import R2RBatchEnv
 from harness_adapters.builtin.runner import run_episodes
+from harness_adapters.cli_train import make_validation_callback
 from sap_test_helpers import TEST_PROMPT, one_thread, read_metrics, train_config_dict
 from tagavlm_plugin.agent import TagaVLMAgent, TagaVLMAgentConfig
 from tagavlm_plugin.config_utils import ConfigError, from_dict, load_config
@@ -113,8 +114,11 @@ def test_overfit_then_the_agent_walks_the_labelled_actions(tmp_path, sap_dir, vi
         batch={"effective_batch_size": len(samples), "per_device_batch_size": len(samples) // 2},
         checkpoint={"output_dir": str(tmp_path / "run"), "save_every_steps": 0},
         logging={"log_every_steps": 10, "progress_bar": False},
+        # validation through the built-in harness, injected by the CLI layer (train split: the
+        # first episodes are exactly the instructions trained on, whose images the fixture has)
+        validation={"every_steps": 20, "split": "train", "max_episodes": 2, "data_dir": str(data_dir)},
     ))
-    recipe = SapRecipe(cfg)
+    recipe = SapRecipe(cfg, validate=make_validation_callback(cfg, None))
     with one_thread():
         try:
             recipe.setup()
@@ -126,8 +130,12 @@ def test_overfit_then_the_agent_walks_the_labelled_actions(tmp_path, sap_dir, vi
             assert all(torch.equal(frozen[n], after[n]) for n in frozen)  # SigLIP untouched
         finally:
             recipe.cleanup()
-    metrics = read_metrics(tmp_path / "run")
+    records = read_metrics(tmp_path / "run")
+    metrics = [m for m in records if "loss" in m]
+    validations = [m for m in records if "validation" in m]
     assert [m["step"] for m in metrics] == [10, 20, 30, 40]
+    assert [m["step"] for m in validations] == [20, 40]
+    assert validations[-1]["validation"]["episodes"] == 2 and validations[-1]["validation"]["sr"] == 100.0
     assert metrics[-1]["loss"] < OVERFIT_LOSS < metrics[0]["loss"]
     assert all(m["samples_per_s"] > 0 and m["lr"] >= 0 for m in metrics)
 
@@ -150,3 +158,56 @@ def test_overfit_then_the_agent_walks_the_labelled_actions(tmp_path, sap_dir, vi
             label = labels[(result.instr_id, step)]
             expected = "stop" if label.startswith("<stop>") else gt[step + 1]
             assert best == expected and scores[best] > 0.5
+
+    # Stage 2 starts from this checkpoint: its first step already sees the overfit loss.
+    stage2 = from_dict(TrainConfig, train_config_dict(
+        tmp_path / "stage2", sap_dir, views_dir, tokenizer_dir, max_steps=1,
+        model={"init_from": str(tmp_path / "run" / FINAL_DIRNAME), "preset": None, "preset_overrides": {},
+               "tokenizer": None},
+        optim={"lr": 1e-6, "warmup_ratio": 0.0, "schedule": "constant"},
+        batch={"effective_batch_size": len(samples), "per_device_batch_size": len(samples)},
+    ))
+    recipe = SapRecipe(stage2)
+    with one_thread():
+        try:
+            recipe.setup()
+            recipe.train()
+        finally:
+            recipe.cleanup()
+    assert read_metrics(tmp_path / "stage2")[0]["loss"] < OVERFIT_LOSS
+
+
+def test_checkpoint_overrides_turn_star_off_for_the_ablation(tmp_path, sap_dir, views_dir, tokenizer_dir):
+    base = tmp_path / "base"
+    from transformers import AutoTokenizer
+
+    tokenizer = AutoTokenizer.from_pretrained(str(tokenizer_dir))
+    model = TagaVLMForConditionalGeneration(tiny_config(
+        text={"vocab_size": len(tokenizer), "max_position_embeddings": 4096},
+        image_token_id=tokenizer.convert_tokens_to_ids("<image>"), star_init="normal"))
+    model.save_pretrained(str(base))
+    tokenizer.save_pretrained(str(base))
+    cfg = from_dict(TrainConfig, train_config_dict(
+        tmp_path / "run", sap_dir, views_dir, tokenizer_dir, max_steps=1,
+        model={"init_from": str(base), "preset": None, "preset_overrides": {}, "tokenizer": None,
+               "checkpoint_overrides": {"star_enabled": False},
+               "trainable": ["projector", "image_newline", "llm"]},
+    ))
+    recipe = SapRecipe(cfg)
+    with one_thread():
+        try:
+            recipe.setup()
+            assert not any(".star_proj." in n for n, _ in recipe.model.named_parameters())
+            recipe.train()
+        finally:
+            recipe.cleanup()
+    assert not TagaVLMForConditionalGeneration.from_pretrained(str(tmp_path / "run" / FINAL_DIRNAME)).config.star_enabled
+    bad = train_config_dict(tmp_path / "bad", sap_dir, views_dir, tokenizer_dir,
+                            model={"init_from": str(base), "preset": None, "preset_overrides": {},
+                                   "tokenizer": None, "checkpoint_overrides": {"stars": 1}})
+    recipe = SapRecipe(from_dict(TrainConfig, bad))
+    with pytest.raises(ConfigError, match="model.checkpoint_overrides.stars"):
+        try:
+            recipe.setup()
+        finally:
+            recipe.cleanup()

@@ -164,3 +164,19 @@ def test_path_that_leaves_the_graph_names_the_instruction(tmp_path, data_dir):
     source = augmentation_source(aug, data_dir, "bad")
     with pytest.raises(ValueError, match=f"instruction {items[0]['path_id']}_0: .*not observed"):
         build_sap(SapBuildConfig(sources=(source,)), tmp_path / "out")
+
+
+def test_build_sap_command_line(tmp_path, data_dir, capsys):
+    from harness_adapters.cli_train import main
+
+    out = tmp_path / "cli"
+    argv = ["build-sap", "--data-dir", str(data_dir), "--split", "val_seen", "--max-instructions", "3",
+            "--output", str(out), "--no-progress"]
+    assert main(argv) == 0
+    assert "SAP samples (3 stop) from 3 instructions (0 already built)" in capsys.readouterr().out
+    assert main(argv) == 0  # rerun: nothing left to build
+    assert "(3 already built)" in capsys.readouterr().out
+    assert main(["build-sap", "--data-dir", str(data_dir), "--aug", "a.json", "--output", str(out)]) == 2
+    assert "1 --aug file(s) but 0 --aug-connectivity" in capsys.readouterr().err
+    assert main(["build-sap", "--data-dir", str(data_dir), "--split", "nope", "--output", str(out)]) == 2
+    assert "unknown split 'nope'" in capsys.readouterr().err
