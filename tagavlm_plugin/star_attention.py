@@ -219,6 +219,8 @@ def _star_rows(
     num_nodes = node_distances.shape[-1]
     if getattr(module, "layer_idx", 0) == 0:
         _validate_node_index_values(node_index, num_nodes)
+    if num_nodes == 0:
+        return None  # a text-only prompt: no node, no bias
 
     query_start = key_length - query_length
     if query_start >= node_length:

@@ -383,6 +383,15 @@ def test_functions_agree_on_masks_and_cache_offsets(mask_kind: str) -> None:
     assert (fast - reference).abs().max().item() <= 1e-5
 
 
+def test_text_only_prompt_without_nodes_is_plain_sdpa() -> None:
+    module = _Attention(4, 2)
+    query, key, value, _, _ = _random_inputs(2, 4, 2, 6, 6)
+    star = dict(node_index=torch.full((2, 6), TEXT_NODE), node_distances=torch.zeros(2, 0, 0))
+    plain, _ = star_sdpa_attention_forward(module, query, key, value, None)
+    for function in (star_sdpa_attention_forward, star_eager_attention_forward):
+        assert torch.equal(function(module, query, key, value, None, **star)[0], plain)
+
+
 def test_dropout_argument_is_applied() -> None:
     module = _Attention(4, 4)
     query, key, value, node_index, distances = _random_inputs(1, 4, 4, 8, 8)
