@@ -44,6 +44,11 @@ class TagaVLMMapGPTAgent(HarnessNavAgent):
             raise ValueError("TagaVLMMapGPTAgent.rollout(reset=False) is not supported: each batch starts fresh")
         return super().rollout(**kwargs)
 
+    def evaluate(self) -> tuple[dict[str, float], Any]:
+        """``test()`` then MapGPT's ``env.eval_metrics(preds, dataset)`` (its second argument is the split name)."""
+        self.test()
+        return self.env.eval_metrics(self.get_results(), getattr(self.env, "name", None))
+
     def _execute(self, obs: list[dict], movers: list[tuple[int, Action]],
                  states: list[_EpisodeState]) -> list[dict]:
         for i, action in movers:

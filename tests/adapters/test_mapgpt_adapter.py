@@ -83,3 +83,12 @@ def test_training_rollouts_are_refused():
         adapter.rollout(train_rl=True)
     with pytest.raises(ValueError, match="reset=False"):
         adapter.rollout(reset=False)
+
+
+def test_evaluate_passes_the_split_name_like_mapgpt():
+    env = FakeDuetEnv(batch_size=1, n_episodes=2, img_root=IMG_ROOT)
+    env.name = "val_unseen"
+    calls = []
+    env.eval_metrics = lambda preds, dataset: calls.append((len(preds), dataset)) or ({}, {})
+    TagaVLMMapGPTAgent(SimpleNamespace(), env, agent=FrontierAgent()).evaluate()
+    assert calls == [(2, "val_unseen")]
