@@ -156,6 +156,11 @@ class HarnessNavAgent:
             out.append(item)
         return out
 
+    def load(self, path: str) -> int:
+        """DUET calls ``agent.load(args.resume_file)``; TagaVLM's weights come from its own config."""
+        raise ValueError(f"resume_file {path!r}: TagaVLM loads its checkpoint from agent_options.checkpoint "
+                         f"in args.{TAGAVLM_CONFIG_ARG}; leave --resume_file unset")
+
     def evaluate(self) -> tuple[dict[str, float], Any]:
         """``test()`` then the harness's own ``env.eval_metrics`` on the results (DUET's return value)."""
         self.test()

@@ -140,10 +140,12 @@ def test_missing_tagavlm_config_is_a_clear_error():
         TagaVLMDuetAgent(SimpleNamespace(), FakeDuetEnv(batch_size=1, n_episodes=1))
 
 
-def test_non_greedy_feedback_is_refused():
+def test_non_greedy_feedback_and_resume_file_are_refused():
     duet = TagaVLMDuetAgent(SimpleNamespace(), FakeDuetEnv(batch_size=1, n_episodes=1), agent=FrontierAgent())
     with pytest.raises(ValueError, match="argmax"):
         duet.test(feedback="sample")
+    with pytest.raises(ValueError, match="agent_options.checkpoint"):
+        duet.load("snap/best_val_unseen")
 
 
 BUILTIN_EPISODES = 12

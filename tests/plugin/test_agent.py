@@ -70,11 +70,8 @@ def model():
     return TagaVLMForConditionalGeneration(tiny_config(star_init="normal")).eval()
 
 
-@pytest.fixture(scope="module")
-def reluctant_model(tokenizer):
-    """The tiny model with the logit of stop's distinguishing token lowered: multi-step episodes."""
-    torch.manual_seed(0)
-    m = TagaVLMForConditionalGeneration(tiny_config(star_init="normal")).eval()
+def _penalise_stop(model, tokenizer) -> None:
+    """Lower the logit of the token where ``<stop>`` and ``<node>`` part ways, on every forward."""
     stop_ids = tokenizer.encode(STOP_ANSWER, add_special_tokens=False)
     node_ids = tokenizer.encode("<node>", add_special_tokens=False)
     first_diff = next(a for a, b in zip(stop_ids, node_ids) if a != b)
@@ -84,7 +81,15 @@ def reluctant_model(tokenizer):
         output[..., first_diff] -= STOP_PENALTY
         return output
 
-    m.lm_head.register_forward_hook(penalise)
+    model.lm_head.register_forward_hook(penalise)
+
+
+@pytest.fixture(scope="module")
+def reluctant_model(tokenizer):
+    """The tiny model made to avoid stopping: multi-step episodes from random weights."""
+    torch.manual_seed(0)
+    m = TagaVLMForConditionalGeneration(tiny_config(star_init="normal")).eval()
+    _penalise_stop(m, tokenizer)
     return m
 
 
@@ -316,20 +321,6 @@ def test_config_errors_name_the_field(tmp_path):
 BUILTIN_BUDGET = 4
 
 
-def _penalise_stop(agent: TagaVLMAgent, tokenizer) -> None:
-    """Same device as ``reluctant_model``, on a model that came from a checkpoint."""
-    stop_ids = tokenizer.encode(STOP_ANSWER, add_special_tokens=False)
-    node_ids = tokenizer.encode("<node>", add_special_tokens=False)
-    first_diff = next(a for a, b in zip(stop_ids, node_ids) if a != b)
-
-    def penalise(module, args, output):
-        output = output.clone()
-        output[..., first_diff] -= STOP_PENALTY
-        return output
-
-    agent.model.lm_head.register_forward_hook(penalise)
-
-
 @pytest.fixture(scope="module")
 def synthetic_world(tmp_path_factory):
     from harness_adapters.synthetic.world import WorldConfig, generate_world
@@ -372,7 +363,7 @@ def test_registered_tagavlm_runs_whole_episodes_on_the_synthetic_world(synthetic
         env = R2RBatchEnv(root, "val_unseen", batch_size=batch_size)
         agent = build_agent("tagavlm", cfg, env)
         assert isinstance(agent, TagaVLMAgent) and agent.config.batch_size == batch_size
-        _penalise_stop(agent, tokenizer)
+        _penalise_stop(agent.model, tokenizer)
         runs[batch_size] = _builtin_run(lambda b: env, agent, items, batch_size)
     assert {k: v[0] for k, v in runs[1].items()} == {k: v[0] for k, v in runs[4].items()}
     assert max(len(traj) for traj, _ in runs[1].values()) > 2, "episodes should take several decisions"
