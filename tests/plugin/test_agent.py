@@ -410,3 +410,25 @@ def test_real_connectivity_batch_1_and_4_and_duet_adapter_agree(data_dir, reluct
         assert flat[0] == item["path"][0]
         assert all(connectivity.graph(item["scan"]).is_edge(a, b) for a, b in zip(flat, flat[1:]))
     assert max(len(traj) for traj, _ in one.values()) > 2
+
+
+def test_duet_adapter_builds_tagavlm_from_args(tmp_path, checkpoint):
+    """DUET's way in: ``TagaVLMDuetAgent(args, env)`` with ``args.tagavlm_config`` naming an eval config."""
+    env = FakeDuetEnv(batch_size=2, n_episodes=2)
+    views = tmp_path / "views"
+    for scan, graph in env.graphs.items():
+        for vp in graph:
+            folder = views / scan / vp
+            folder.mkdir(parents=True)
+            for view in range(36):
+                RandomImageStore()._image((scan, vp, view), (6, 8)).save(folder / f"{view}.png")
+    config = tmp_path / "eval.yaml"
+    config.write_text(f"agent: tagavlm\nagent_options:\n  checkpoint: {checkpoint}\n"
+                      f"  image_store: {{kind: stitched, path: {views}, ext: png}}\n")
+    args = SimpleNamespace(tagavlm_config=str(config), tagavlm_set=["max_decisions=3"], max_action_len=3)
+    duet = TagaVLMDuetAgent(args, env)
+    assert isinstance(duet.agent, TagaVLMAgent) and duet.agent.max_decisions == 3
+    duet.test()
+    results = duet.get_results()
+    assert {r["instr_id"] for r in results} == {item["instr_id"] for item in env.data}
+    assert all(r["trajectory"][0] == [item["path"][0]] for r, item in zip(results, env.data))
