@@ -242,7 +242,16 @@ class SapRecipe:
                 gradient_clipping=self.config.optim.max_grad_norm or 0.0,
                 offload_optimizer_device="cpu" if dist.zero_offload_optimizer else "none",
             )
-        return Accelerator(**kwargs)
+        accelerator = Accelerator(**kwargs)
+        wanted = {"fsdp": "FSDP", "deepspeed_zero2": "DEEPSPEED"}.get(strategy)
+        got = str(accelerator.distributed_type).rsplit(".", 1)[-1]
+        if wanted is not None and got != wanted:
+            # accelerate silently falls back to DDP where the engine is unavailable (e.g. FSDP on CPU)
+            raise ConfigError(
+                f"distributed.strategy: {strategy} was asked for but accelerate runs {got} "
+                "(FSDP and DeepSpeed need accelerator devices and a distributed launch: torchrun or accelerate launch)"
+            )
+        return accelerator
 
     def _load_tokenizer(self):
         from transformers import AutoTokenizer

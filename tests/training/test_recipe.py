@@ -211,3 +211,30 @@ def test_checkpoint_overrides_turn_star_off_for_the_ablation(tmp_path, sap_dir, 
             recipe.setup()
         finally:
             recipe.cleanup()
+
+
+@pytest.mark.parametrize("strategy, message", [
+    ("fsdp", "distributed.strategy: fsdp was asked for but accelerate runs NO"),
+    ("deepspeed_zero2", "distributed.strategy: deepspeed_zero2 needs the deepspeed package"),
+])
+def test_an_engine_that_cannot_run_here_is_refused_not_replaced(tmp_path, sap_dir, views_dir, tokenizer_dir,
+                                                                strategy, message):
+    """FSDP on a CPU-only machine (accelerate would silently run plain DDP) and ZeRO-2 without the
+    deepspeed package stop in setup, naming the field."""
+    pytest.importorskip("accelerate")
+    try:
+        import deepspeed  # noqa: F401
+        if strategy == "deepspeed_zero2":
+            pytest.skip("deepspeed is installed here; the missing-package error cannot be shown")
+    except ImportError:
+        pass
+    if strategy == "fsdp" and torch.accelerator.is_available():
+        pytest.skip("an accelerator is present: FSDP can run")
+    cfg = from_dict(TrainConfig, train_config_dict(tmp_path / "run", sap_dir, views_dir, tokenizer_dir,
+                                                   distributed={"strategy": strategy, "mixed_precision": "no"}))
+    recipe = SapRecipe(cfg)
+    with pytest.raises(ConfigError, match=message):
+        try:
+            recipe.setup()
+        finally:
+            recipe.cleanup()
