@@ -7,8 +7,8 @@
 # trained) and the Matterport skybox strips for visited-node panoramas. For a checkpoint you trained
 # with eval_configs/train_stage2_r2r.yaml use checkpoint: runs/train_stage2_r2r/final and the
 # image_store section of that file (MapGPT view folder, channel order irrelevant).
-# 7B in bf16 needs about 16 GB of GPU memory for weights; batch 4 keeps the KV caches of the
-# scored answers within an 80 GB card on long episodes.
+# 7B in bf16: about 16 GB of weights. Scoring copies a prompt's KV cache (about 57 KB per token,
+# 170 MB at 3,000 tokens) once per answer scored together, so continuation_batch_size is 16 here.
 agent: tagavlm
 split: val_unseen
 output: runs/r2r_val_unseen_tagavlm_7b
@@ -26,3 +26,4 @@ agent_options:
   budget_fallback: best_scored
   device: cuda
   dtype: bfloat16
+  continuation_batch_size: 16
