@@ -12,7 +12,7 @@ from PIL import Image
 from harness_adapters.duet import TagaVLMDuetAgent
 from tagavlm_plugin.agent import STOP_KEY, TagaVLMAgent, TagaVLMAgentConfig, load_agent_config
 from tagavlm_plugin.agent_api import PRIVILEGED_KEYS, Episode
-from tagavlm_plugin.config_utils import ConfigError, from_dict
+from tagavlm_plugin.config_utils import ConfigError, from_dict, to_dict
 from tagavlm_plugin.image_stores import ImageStore
 from tagavlm_plugin.modeling import TagaVLMForConditionalGeneration
 from tagavlm_plugin.presets import tiny_config
@@ -352,9 +352,7 @@ def test_registered_tagavlm_runs_whole_episodes_on_the_synthetic_world(synthetic
     from harness_adapters.builtin.episodes import load_episodes
 
     root = synthetic_world.root
-    options = {"checkpoint": str(checkpoint),
-               "image_store": {"kind": "skybox", "path": str(synthetic_world.images_dir),
-                               "views_path": str(synthetic_world.images_dir), "ext": synthetic_world.image_ext}}
+    options = {"checkpoint": str(checkpoint), "image_store": to_dict(synthetic_world.image_store_config())}
     items = load_episodes(root, "val_unseen")
     runs = {}
     for batch_size in (1, 4):
