@@ -177,3 +177,15 @@ def test_duet_adapter_on_builtin_env_equals_builtin_runner(data_dir):
         assert all(graph.is_edge(a, b) for a, b in zip(flat, flat[1:]))
     avg, _ = duet.evaluate()
     assert {"sr", "spl", "nav_error"} <= set(avg)
+
+
+def test_privileged_baseline_inside_duet_uses_the_envs_own_shortest_paths_and_metrics():
+    """Our oracle baseline run through the adapter on DUET's env objects reaches every goal."""
+    from harness_adapters.builtin.baselines import ShortestAgent
+
+    env = FakeDuetEnv(batch_size=4, n_episodes=N_EPISODES)
+    duet = TagaVLMDuetAgent(SimpleNamespace(), env, agent=ShortestAgent(env.shortest_paths))
+    avg, per_episode = duet.evaluate()
+    assert avg["sr"] == 100.0 and max(per_episode["nav_error"]) == 0.0
+    got = {r["instr_id"]: [vp for step in r["trajectory"] for vp in step] for r in duet.get_results()}
+    assert all(got[item["instr_id"]] == item["path"] for item in env.data)
