@@ -159,7 +159,7 @@ class _EpisodeState:
     stop_probability: dict[str, float] = field(default_factory=dict)
     """viewpoint -> highest P(stop) the model gave while standing there."""
     visual_tokens: dict[NodeImage, torch.Tensor] = field(default_factory=dict)
-    """node image spec -> (T, H) visual tokens on the model's device."""
+    """node image spec -> (T, H) visual tokens on the model's device (the last prompt's nodes)."""
 
 
 def _candidates(ob: dict) -> list[CandidateObs]:
@@ -355,6 +355,10 @@ class TagaVLMAgent(NavAgent):
                     st.visual_tokens[spec] = row
             self.stats.images_encoded += len(keys)
             self.stats.vision_seconds += time.perf_counter() - started
+        for st, prompt in zip(states, prompts):
+            # A candidate's spec only grows (more observers) and a visited node keeps its panorama,
+            # so a spec missing from the current prompt is never needed again: keep memory bounded.
+            st.visual_tokens = {node.image: st.visual_tokens[node.image] for node in prompt.nodes}
         return torch.stack([st.visual_tokens[node.image] for st, prompt in zip(states, prompts)
                             for node in prompt.nodes])  # (N, T, H)
 

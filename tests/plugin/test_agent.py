@@ -195,7 +195,9 @@ def test_each_distinct_node_image_is_encoded_once_per_episode(reluctant_model, t
     specs = set()
     for _ in range(4):
         action = agent.act(ob)
-        specs |= {node.image for node in build_prompt(episode.instruction, agent._states[0].topo_map).nodes}
+        nodes = build_prompt(episode.instruction, agent._states[0].topo_map).nodes
+        specs |= {node.image for node in nodes}
+        assert set(agent._states[0].visual_tokens) == {node.image for node in nodes}  # stale specs dropped
         if action.stop:
             break
         env.env.sims[0].newEpisode([ob["scan"]], [action.path[-1]], [0.0], [0.0])
