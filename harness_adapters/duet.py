@@ -21,6 +21,7 @@ because a silent teleport across the map would inflate every metric.
 """
 from __future__ import annotations
 
+import abc
 import logging
 from dataclasses import dataclass, field
 from typing import Any, Sequence
@@ -95,7 +96,7 @@ class _EpisodeState:
             prev = hop
 
 
-class HarnessNavAgent:
+class HarnessNavAgent(abc.ABC):
     """DUET-style evaluation loop around a :class:`NavAgent`; subclasses define how a move is made.
 
     Holds no harness imports, so it also runs on the built-in harness's DUET-compatible env.
@@ -199,9 +200,11 @@ class HarnessNavAgent:
                 obs = self._execute(obs, movers, states)
         return [st.trajectory for st in states]
 
+    @abc.abstractmethod
     def _execute(self, obs: list[dict], movers: list[tuple[int, Action]],
                  states: list[_EpisodeState]) -> list[dict]:
-        raise NotImplementedError
+        """Move every ``(batch index, action)`` of ``movers`` in the simulator, record the path in
+        ``states[i].trajectory``, and return fresh observations for the whole batch."""
 
 
 class TagaVLMDuetAgent(HarnessNavAgent):
