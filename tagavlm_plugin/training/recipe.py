@@ -154,9 +154,13 @@ class TrainerState:
     samples_seen: int = 0
     tokens_seen: int = 0
     """Supervised (answer) tokens seen."""
+    data_order: dict | None = None
+    """What fixes the sample order (dataset size, effective batch, seed, shuffle): a resume with
+    other values would not continue the same stream, so it is refused."""
 
     def to_json(self) -> dict:
-        return {"step": self.step, "samples_seen": self.samples_seen, "tokens_seen": self.tokens_seen}
+        return {"step": self.step, "samples_seen": self.samples_seen, "tokens_seen": self.tokens_seen,
+                "data_order": self.data_order}
 
 
 def checkpoint_dirs(output_dir: Path) -> list[Path]:
@@ -348,17 +352,35 @@ class SapRecipe:
 
             (self.output_dir / CONFIG_FILENAME).write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
         acc.wait_for_everyone()
-        if cfg.checkpoint.resume == "auto":
-            found = checkpoint_dirs(self.output_dir)
-            if found:
-                self._load_checkpoint(found[-1])
+        self.state.data_order = self._data_order()
+        found = checkpoint_dirs(self.output_dir)
+        if found and cfg.checkpoint.resume == "never":
+            raise ConfigError(f"checkpoint.resume: never, but {self.output_dir} already holds checkpoints "
+                              f"(newest {found[-1].name}); use a new checkpoint.output_dir or resume: auto")
+        if found:
+            self._load_checkpoint(found[-1])
         self._open_metrics()
 
     def _load_checkpoint(self, folder: Path) -> None:
         self.accelerator.load_state(str(folder / STATE_DIRNAME))
         data = json.loads((folder / TRAINER_STATE_FILENAME).read_text())
-        self.state = TrainerState(**data)
+        saved = TrainerState(**data)
+        current = self._data_order()
+        if saved.data_order is not None and saved.data_order != current:
+            changed = sorted(k for k in current if saved.data_order.get(k) != current[k])
+            raise ConfigError(
+                f"checkpoint.resume: {folder} was trained with another data order ({', '.join(changed)}: "
+                f"{ {k: saved.data_order.get(k) for k in changed} } -> { {k: current[k] for k in changed} }); "
+                "resume with the same data and batch settings, or set checkpoint.resume=never with a new output_dir"
+            )
+        saved.data_order = current
+        self.state = saved
         self.accelerator.print(f"resumed from {folder} at step {self.state.step}")
+
+    def _data_order(self) -> dict:
+        p = self.plan
+        return {"num_samples": p.num_samples, "effective_batch_size": p.effective_batch_size, "seed": p.seed,
+                "shuffle": p.shuffle}
 
     def _open_metrics(self) -> None:
         """Open ``metrics.jsonl`` for appending, first dropping records past the resumed step."""
@@ -378,14 +400,17 @@ class SapRecipe:
         self._metrics_file = open(path, "a", encoding="utf-8")
 
     # ------------------------------------------------------------------ train
-    def _collate_step(self, step: int) -> list[SapBatch]:
-        rank = self.accelerator.process_index
-        return [self.collator([self.dataset[i] for i in indices]) for indices in self.plan.micro_batches(step, rank)]
+    def _collate(self, indices: list[int]) -> SapBatch:
+        return self.collator([self.dataset[i] for i in indices])
 
-    def _submit(self, step: int) -> Future | None:
+    def _micro_batches(self, step: int) -> list[list[int]]:
+        return self.plan.micro_batches(step, self.accelerator.process_index)
+
+    def _submit(self, step: int) -> list[Future] | None:
+        """Start collating step ``step``'s micro-batches in the loader threads (one task each)."""
         if self._executor is None or step >= self.config.max_steps:
             return None
-        return self._executor.submit(self._collate_step, step)
+        return [self._executor.submit(self._collate, indices) for indices in self._micro_batches(step)]
 
     def train(self) -> None:
         """Run optimizer steps from ``state.step`` to ``max_steps``, checkpointing as configured."""
@@ -406,7 +431,10 @@ class SapRecipe:
         self.model.train()
         while self.state.step < cfg.max_steps:
             step = self.state.step
-            micro = pending.result() if pending is not None else self._collate_step(step)
+            if pending is not None:
+                micro = [future.result() for future in pending]
+            else:
+                micro = [self._collate(indices) for indices in self._micro_batches(step)]
             pending = self._submit(step + 1)
             counts = torch.tensor([float(sum(b.num_target_tokens for b in micro))], device=device)
             global_tokens = acc.reduce(counts, reduction="sum").item()
@@ -415,7 +443,8 @@ class SapRecipe:
             grad_norm = None
             for batch in micro:
                 with acc.accumulate(self.model):
-                    out = self.model(**batch.model_inputs(device), logits_to_keep=batch.answer_width + 1)
+                    out = self.model(**batch.model_inputs(device), use_cache=False,
+                                     logits_to_keep=batch.answer_width + 1)
                     loss_sum = answer_loss_sum(out.logits, batch.labels.to(device), batch.answer_width)
                     acc.backward(loss_sum * scale)
                     step_loss += loss_sum.detach()

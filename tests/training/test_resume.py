@@ -9,10 +9,14 @@ import subprocess
 import time
 from pathlib import Path
 
+import pytest
 import torch
 from safetensors.torch import load_file
 
 from sap_test_helpers import PYTHON, REPO_ROOT, read_metrics, subprocess_env, train_config_dict, write_config
+from tagavlm_plugin.config_utils import ConfigError, load_config
+from tagavlm_plugin.training.config import TrainConfig
+from tagavlm_plugin.training.recipe import SapRecipe
 
 STEPS = 10
 SAVE_EVERY = 2
@@ -42,7 +46,7 @@ def _config(tmp_path: Path, name: str, sap_dir, views_dir, tokenizer_dir) -> Pat
                # dropout makes the result depend on the restored RNG state, not only on the weights
                "preset_overrides": {"text": {"max_position_embeddings": 4096, "attention_dropout": 0.2},
                                     "star_init": "normal"}},
-        data={"train": [str(sap_dir)], "shuffle": True,
+        data={"train": [str(sap_dir)], "shuffle": True, "num_workers": 2,  # background collation
               "image_store": {"kind": "views", "path": str(views_dir), "ext": "png"},
               "prompt": {"system_prompt": "Follow the instruction. Answer <node>i</node> or <stop>."},
               "max_length": 4096},
@@ -86,3 +90,16 @@ def test_killed_run_resumes_to_the_same_weights(tmp_path, sap_dir, views_dir, to
     assert [m["loss"] for m in read_metrics(run_dir)] == ref_losses
     expected = [f"step_{s:07d}" for s in range(SAVE_EVERY, STEPS + 1, SAVE_EVERY)]
     assert sorted(p.name for p in (run_dir / "checkpoints").iterdir()) == expected  # no *.tmp left
+
+    # Resuming with settings that change the sample order is refused, naming what changed; so is
+    # starting over into a folder that holds checkpoints with resume: never.
+    for overrides, message in (
+        (["batch.effective_batch_size=2"], r"another data order \(effective_batch_size"),
+        (["checkpoint.resume=never"], "checkpoint.resume: never, but .* already holds checkpoints"),
+    ):
+        recipe = SapRecipe(load_config(TrainConfig, killed_cfg, [f"max_steps={STEPS + 1}", *overrides]))
+        with pytest.raises(ConfigError, match=message):
+            try:
+                recipe.setup()
+            finally:
+                recipe.cleanup()
