@@ -51,3 +51,29 @@ def test_plain_checkout_lists_the_shipped_adapters(monkeypatch):
     factories = {item.name: item.target for item in listings}
     assert AdapterInfo("x", "", factories["duet"]).load_factory() is TagaVLMDuetAgent
     assert AdapterInfo("x", "", factories["mapgpt"]).load_factory() is TagaVLMMapGPTAgent
+
+
+def test_every_entry_point_declared_in_setup_py_resolves_to_an_adapter():
+    import ast
+    import importlib
+    from pathlib import Path
+
+    from harness_adapters.registry import AdapterInfo
+
+    tree = ast.parse((Path(__file__).resolve().parents[2] / "setup.py").read_text())
+    declared = None
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Dict):
+            for key, value in zip(node.keys, node.values):
+                if isinstance(key, ast.Constant) and key.value == GROUP:
+                    declared = ast.literal_eval(value)
+    assert declared, f"setup.py declares no {GROUP} entry points"
+    names = set()
+    for line in declared:
+        name, _, target = (part.strip() for part in line.partition("="))
+        module_name, _, attr = target.partition(":")
+        info = getattr(importlib.import_module(module_name), attr)
+        assert isinstance(info, AdapterInfo) and info.name == name, line
+        info.load_factory()
+        names.add(name)
+    assert {"builtin", "duet", "mapgpt"} <= names
