@@ -10,9 +10,11 @@ GROUP = cli.ENTRY_POINT_GROUP
 
 
 def _fake_entry_points(monkeypatch, *eps: metadata.EntryPoint) -> None:
-    def entry_points(group=None):
-        assert group == GROUP
-        return list(eps)
+    real = metadata.entry_points
+
+    def entry_points(group=None, **kwargs):
+        # other groups (networkx reads its backends on import) keep the real answer
+        return list(eps) if group == GROUP else real(group=group, **kwargs)
 
     monkeypatch.setattr(cli.metadata, "entry_points", entry_points)
 
