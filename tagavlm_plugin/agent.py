@@ -48,7 +48,7 @@ from .config_utils import ConfigError, load_config, read_yaml
 from .constants import MAX_DECISIONS
 from .image_stores import ImageStore, ImageStoreConfig, node_image, open_image_store
 from .processing import TagaVLMProcessor
-from .prompt import IM_END, NavPrompt, NodeImage, PromptConfig, build_prompt, valid_answer_index
+from .prompt import ANSWER_END, IM_END, NavPrompt, NodeImage, PromptConfig, build_prompt, valid_answer_index
 from .topo_map import CandidateObs, TopoMap
 
 DecodeMode = Literal["constrained", "generate"]
@@ -363,9 +363,10 @@ class TagaVLMAgent(NavAgent):
                             for node in prompt.nodes])  # (N, T, H)
 
     def _answer_tokens(self, answer: str) -> list[int]:
+        """Token ids of ``answer`` + ``ANSWER_END``, encoded exactly as the SAP collator encodes targets."""
         ids = self._answer_ids.get(answer)
         if ids is None:
-            ids = self._answer_ids[answer] = self.tokenizer.encode(answer + IM_END, add_special_tokens=False)
+            ids = self._answer_ids[answer] = self.processor.encode_text(answer + ANSWER_END)
         return ids
 
     # ------------------------------------------------------------------ decoding
