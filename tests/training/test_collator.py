@@ -15,7 +15,6 @@ from sap_test_helpers import TEST_PROMPT, TINY_MAX_POSITIONS, one_thread
 from tagavlm_plugin.image_stores import ImageStoreConfig, node_image, open_image_store
 from tagavlm_plugin.modeling import IGNORE_INDEX, TagaVLMForConditionalGeneration
 from tagavlm_plugin.presets import tiny_config
-from tagavlm_plugin.processing import TagaVLMProcessor
 from tagavlm_plugin.prompt import IM_END, build_prompt
 from tagavlm_plugin.tokenization import image_token_id
 from tagavlm_plugin.topo_map import CandidateObs, TopoMap

@@ -16,8 +16,8 @@ from sap_test_helpers import TEST_PROMPT, one_thread, read_metrics, train_config
 from tagavlm_plugin.agent import TagaVLMAgent, TagaVLMAgentConfig
 from tagavlm_plugin.config_utils import ConfigError, from_dict, load_config
 from tagavlm_plugin.image_stores import ImageStoreConfig
-from tagavlm_plugin.presets import tiny_config
 from tagavlm_plugin.modeling import TagaVLMForConditionalGeneration
+from tagavlm_plugin.presets import tiny_config
 from tagavlm_plugin.training.config import DEFAULT_TRAINABLE, TrainConfig
 from tagavlm_plugin.training.dataset import SapDataset
 from tagavlm_plugin.training.recipe import (
@@ -221,7 +221,6 @@ def test_an_engine_that_cannot_run_here_is_refused_not_replaced(tmp_path, sap_di
                                                                 strategy, message):
     """FSDP on a CPU-only machine (accelerate would silently run plain DDP) and ZeRO-2 without the
     deepspeed package stop in setup, naming the field."""
-    pytest.importorskip("accelerate")
     try:
         import deepspeed  # noqa: F401
         if strategy == "deepspeed_zero2":
