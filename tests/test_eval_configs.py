@@ -67,21 +67,18 @@ def test_config_loads_against_the_code(path: Path):
         assert train_config and (REPO_ROOT / train_config).is_file(), f"{path.name}: {train_config} does not exist"
         return
     assert _flag(argv, "--config") == rel, f"{path.name}: the command must use --config {rel}"
+    from tagavlm_plugin.training.config import TrainConfig
+
     if argv[1] == "eval":
         _check_eval_config(path, _overrides(argv))
     elif argv[1] == "train":
-        from tagavlm_plugin.training.config import TrainConfig
-
         load_config(TrainConfig, path, _overrides(argv))
     else:
         from harness_adapters.demo import DemoConfig
 
         load_config(DemoConfig, path, _overrides(argv))
     for command in _quoted_train_commands(path):
-        from tagavlm_plugin.training.config import TrainConfig
-
-        train_path = REPO_ROOT / _flag(command, "--config")
-        load_config(TrainConfig, train_path, _overrides(command))
+        load_config(TrainConfig, REPO_ROOT / _flag(command, "--config"), _overrides(command))
 
 
 def _check_eval_config(path: Path, overrides: list[str]) -> None:
