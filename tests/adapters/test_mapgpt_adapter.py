@@ -92,3 +92,21 @@ def test_evaluate_passes_the_split_name_like_mapgpt():
     env.eval_metrics = lambda preds, dataset: calls.append((len(preds), dataset)) or ({}, {})
     TagaVLMMapGPTAgent(SimpleNamespace(), env, agent=FrontierAgent()).evaluate()
     assert calls == [(2, "val_unseen")]
+
+
+def test_on_the_builtin_simulator_it_walks_what_the_builtin_runner_walks(data_dir):
+    """Real connectivity: MapGPT-style turning and stepping on the built-in MatterSim-style sims."""
+    from harness_adapters.builtin.connectivity import Connectivity
+    from harness_adapters.builtin.env import R2RBatchEnv
+    from harness_adapters.builtin.episodes import load_episodes
+    from harness_adapters.builtin.runner import run_episodes
+
+    connectivity = Connectivity(data_dir)
+    items = load_episodes(data_dir, "val_seen")[:6]
+    runner_env = R2RBatchEnv(data_dir, "val_seen", batch_size=1, connectivity=connectivity, episodes=items)
+    expected = {r.instr_id: r.trajectory for r in run_episodes(runner_env, FrontierAgent(), items)}
+    env = R2RBatchEnv(data_dir, "val_seen", batch_size=1, connectivity=connectivity, episodes=list(items))
+    adapter = TagaVLMMapGPTAgent(SimpleNamespace(max_action_len=15), env, agent=FrontierAgent())
+    adapter.test()
+    assert {r["instr_id"]: r["trajectory"] for r in adapter.get_results()} == expected
+    assert sum(len(step) > 1 for traj in expected.values() for step in traj[1:]) > 0
