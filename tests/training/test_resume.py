@@ -27,7 +27,7 @@ POLL_S = 0.02
 
 
 def _command(config: Path) -> list[str]:
-    return [PYTHON, "-m", "harness_adapters.cli_train", "train", "--config", str(config),
+    return [PYTHON, "-m", "harness_adapters.cli", "train", "--config", str(config),  # the `tagavlm` entry point
             "--set", f"max_steps={STEPS}"]
 
 
