@@ -15,3 +15,5 @@ MAX_DECISIONS = 15
 """Decision budget per episode (DUET's ``max_action_len``)."""
 STOP_NODE_ID = 0
 """Prompt id of the stop action."""
+IMAGE_PLACEHOLDER = "<image>"
+"""Text marker of one node image in a prompt; the processor turns each into one image token."""

@@ -17,8 +17,8 @@ import numpy as np
 import torch
 from PIL import Image
 
-IMAGE_PLACEHOLDER = "<image>"
-"""Text marker of a node image in a prompt."""
+from .constants import IMAGE_PLACEHOLDER
+
 SIGLIP_MEAN = (0.5, 0.5, 0.5)
 """SigLIP normalisation mean (also the padding colour, as LLaVA's ``expand2square``)."""
 SIGLIP_STD = (0.5, 0.5, 0.5)

@@ -33,11 +33,9 @@ from typing import Literal, Mapping
 
 import numpy as np
 
-from .constants import STOP_NODE_ID
+from .constants import IMAGE_PLACEHOLDER, STOP_NODE_ID
 from .topo_map import NodeKind, TopoMap
 
-IMAGE_PLACEHOLDER = "<image>"
-"""One placeholder per node image; the model expands it into the node's visual tokens."""
 IM_START = "<|im_start|>"
 IM_END = "<|im_end|>"
 ENDOFTEXT = "<|endoftext|>"
