@@ -6,6 +6,10 @@
 ``instruction``, ``instr_encoding``, ``path_id``, ``distance``) so that DUET-style code can read
 ``env.data`` unchanged. The test split has no ``distance`` and only the start in ``path``.
 
+:func:`load_episodes_file` reads any file in this format wherever it lives (augmentation files such
+as ScaleVLN/HM3D, with their own connectivity, included); :func:`load_episodes` is that reader on
+a split's file, so every source goes through one parsing and validation path.
+
 The start heading is stored raw (as in the file); the simulator snaps it to the nearest 30 degree
 view like MatterSim's discretised mode, and :func:`to_agent_episode` gives agents that snapped
 heading, which is what they actually face.
@@ -67,33 +71,30 @@ def split_file(data_dir: str | Path, split: str) -> Path:
     )
 
 
-def load_episodes(data_dir: str | Path, split: str, connectivity: Connectivity | None = None) -> list[dict]:
-    """DUET-style episode dicts of ``split``, one per instruction, in file order.
+def load_episodes_file(path: str | Path, connectivity: Connectivity | None = None) -> list[dict]:
+    """DUET-style episode dicts of one R2R-format annotation file, one per instruction, in file order.
 
-    With ``connectivity`` every scan and path viewpoint is checked; an unknown one raises
-    ValueError naming the file, the ``path_id`` and the value.
+    The file may live anywhere (an R2R split, an augmentation file such as ScaleVLN/HM3D with its
+    own connectivity); :func:`load_episodes` is this on ``split_file(data_dir, split)``. Every
+    item must have ``scan``, ``path_id``, a non-empty ``path``, a finite ``heading`` and
+    ``instructions``; a bad one raises ValueError naming the file and the item (``item #n`` or
+    its ``path_id``). With ``connectivity`` the scans and path viewpoints are then checked as in
+    :func:`check_episodes`.
     """
-    path = split_file(data_dir, split)
+    path = Path(path)
     items = read_json_list(path, "paths")
     episodes: list[dict] = []
     for n, item in enumerate(items):
-        where = f"{path}: item #{n}"
+        if not isinstance(item, dict):
+            raise ValueError(f"{path}: item #{n} is a {type(item).__name__}, expected an object")
         missing = [k for k in REQUIRED_ITEM_KEYS if k not in item]
         if missing:
-            raise ValueError(f"{where} has no {missing[0]!r}")
+            raise ValueError(f"{path}: item #{n} has no {missing[0]!r}")
         where = f"{path}: path_id {item['path_id']}"
         if not item["path"]:
             raise ValueError(f"{where}: empty 'path'")
         if not isinstance(item["heading"], (int, float)) or not math.isfinite(item["heading"]):
             raise ValueError(f"{where}: 'heading' must be a finite number, got {item['heading']!r}")
-        if connectivity is not None:
-            try:
-                graph = connectivity.graph(item["scan"])
-            except (ValueError, FileNotFoundError) as exc:
-                raise ValueError(f"{where}: {exc}") from None
-            for vp in item["path"]:
-                if vp not in graph:
-                    raise ValueError(f"{where}: viewpoint {vp!r} is not an included viewpoint of scan {item['scan']}")
         encodings = item.get("instr_encodings")
         for k, instruction in enumerate(item["instructions"]):
             episode = {
@@ -109,7 +110,38 @@ def load_episodes(data_dir: str | Path, split: str, connectivity: Connectivity |
             if encodings is not None:
                 episode["instr_encoding"] = encodings[k]
             episodes.append(episode)
+    if connectivity is not None:
+        check_episodes(episodes, connectivity, path)
     return episodes
+
+
+def check_episodes(episodes: list[dict], connectivity: Connectivity, source: str | Path) -> None:
+    """Raise ValueError when an episode's scan or a path viewpoint is not in ``connectivity``.
+
+    A separate step so that a caller can first read a file (:func:`load_episodes_file` without
+    connectivity), build a :class:`Connectivity` restricted to the scans it names (an
+    augmentation connectivity folder need not have ``scans.txt``), then check. The error names
+    ``source`` (the annotation file), the ``path_id`` and the bad value.
+    """
+    for episode in episodes:
+        where = f"{source}: path_id {episode['path_id']}"
+        try:
+            graph = connectivity.graph(episode["scan"])
+        except (ValueError, FileNotFoundError) as exc:
+            raise ValueError(f"{where}: {exc}") from None
+        for vp in episode["path"]:
+            if vp not in graph:
+                raise ValueError(f"{where}: viewpoint {vp!r} is not an included viewpoint of scan {episode['scan']}")
+
+
+def load_episodes(data_dir: str | Path, split: str, connectivity: Connectivity | None = None) -> list[dict]:
+    """DUET-style episode dicts of ``split``, one per instruction, in file order.
+
+    Reads :func:`split_file` with :func:`load_episodes_file`; with ``connectivity`` every scan and
+    path viewpoint is checked, and an unknown one raises ValueError naming the file, the
+    ``path_id`` and the value.
+    """
+    return load_episodes_file(split_file(data_dir, split), connectivity)
 
 
 def to_agent_episode(item: dict) -> Episode:

@@ -25,7 +25,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -44,7 +43,7 @@ from tagavlm_plugin.training.samples import (
 
 from .candidates import make_candidates
 from .connectivity import CONNECTIVITY_DIRNAME, CONNECTIVITY_SUFFIX, Connectivity
-from .episodes import R2R_DIRNAME, R2R_FILE, load_episodes, snap_heading, split_file
+from .episodes import check_episodes, load_episodes_file, snap_heading, split_file
 
 STATUS_IN_PROGRESS = "in_progress"
 STATUS_COMPLETE = "complete"
@@ -157,22 +156,13 @@ def augmentation_source(annotations: str | os.PathLike, connectivity: str | os.P
 def _source_episodes(source: SapSource) -> tuple[list[dict], Connectivity]:
     """Episodes (one per instruction, file order) of ``source``, validated against its graphs.
 
-    ``episodes.load_episodes`` reads ``{data_dir}/r2r/R2R_{split}.json``; an arbitrary file is
-    presented to it through a temporary folder holding a link, so every source is parsed and
-    validated by the one R2R reader.
+    Parsed and checked by the harness's one R2R reader (``episodes.load_episodes_file``). The
+    connectivity is restricted to the scans the file names, because an augmentation folder need
+    not have a ``scans.txt``; so the file is read first and checked against it afterwards.
     """
-    with open(source.annotations, encoding="utf-8") as fh:
-        try:
-            scans = sorted({item["scan"] for item in json.load(fh)})
-        except (json.JSONDecodeError, KeyError, TypeError) as exc:
-            raise ValueError(f"{source.annotations}: not an R2R-format annotation file ({exc})") from None
-    connectivity = Connectivity(source.data_dir, scans=scans)
-    with tempfile.TemporaryDirectory(prefix="tagavlm_sap_") as tmp:
-        split = "source"
-        link = Path(tmp) / R2R_DIRNAME / R2R_FILE.format(split=split)
-        link.parent.mkdir()
-        os.symlink(source.annotations.resolve(), link)
-        episodes = load_episodes(tmp, split, connectivity=connectivity)
+    episodes = load_episodes_file(source.annotations)
+    connectivity = Connectivity(source.data_dir, scans=sorted({ep["scan"] for ep in episodes}))
+    check_episodes(episodes, connectivity, source.annotations)
     return episodes, connectivity
 
 

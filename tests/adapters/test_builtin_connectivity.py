@@ -3,12 +3,20 @@ from __future__ import annotations
 
 import json
 import math
+import re
 
 import numpy as np
 import pytest
 
 from harness_adapters.builtin.connectivity import Connectivity, load_scan_graph
-from harness_adapters.builtin.episodes import available_splits, load_episodes, snap_heading, to_agent_episode
+from harness_adapters.builtin.episodes import (
+    available_splits,
+    check_episodes,
+    load_episodes,
+    load_episodes_file,
+    snap_heading,
+    to_agent_episode,
+)
 from tests.adapters.builtin_world import GRID_SPACING_M, write_world
 
 DEG = math.pi / 180.0
@@ -95,6 +103,42 @@ def test_episode_errors_name_split_and_viewpoint(world):
     path.write_text(json.dumps(items))
     with pytest.raises(ValueError, match="item #0 has no 'heading'"):
         load_episodes(world, "val_tiny")
+
+
+def test_episodes_file_anywhere_is_the_split_reader(world, tmp_path):
+    """An annotation file outside ``r2r/`` (an augmentation file) parses exactly like a split."""
+    aug = tmp_path / "aug" / "my_aug.json"
+    aug.parent.mkdir()
+    aug.write_text((world / "r2r" / "R2R_val_tiny.json").read_text())
+    conn = Connectivity(world)
+    assert load_episodes_file(aug, conn) == load_episodes(world, "val_tiny", conn)
+    assert len(load_episodes_file(str(aug))) == 60
+
+
+def test_episodes_file_errors_name_the_file_and_entry(world, tmp_path):
+    aug = tmp_path / "my_aug.json"
+    items = json.loads((world / "r2r" / "R2R_val_tiny.json").read_text())
+    bad = json.loads(json.dumps(items))
+    bad[4]["path"][-1] = "ghost_vp"
+    aug.write_text(json.dumps(bad))
+    eps = load_episodes_file(aug)  # structure is fine; the graphs are checked only with connectivity
+    with pytest.raises(ValueError, match=rf"{re.escape(str(aug))}: path_id 4: viewpoint 'ghost_vp' is not an included viewpoint"):
+        load_episodes_file(aug, Connectivity(world))
+    with pytest.raises(ValueError, match=rf"{re.escape(str(aug))}: path_id 4: viewpoint 'ghost_vp'"):
+        check_episodes(eps, Connectivity(world), aug)
+    bad[2]["heading"] = "north"
+    aug.write_text(json.dumps(bad))
+    with pytest.raises(ValueError, match=rf"{re.escape(str(aug))}: path_id 2: 'heading' must be a finite number, got 'north'"):
+        load_episodes_file(aug)
+    aug.write_text(json.dumps(items[:1] + [{"scan": "grid"}]))
+    with pytest.raises(ValueError, match=rf"{re.escape(str(aug))}: item #1 has no 'path_id'"):
+        load_episodes_file(aug)
+    aug.write_text(json.dumps(items[:1] + [["grid"]]))
+    with pytest.raises(ValueError, match=rf"{re.escape(str(aug))}: item #1 is a list, expected an object"):
+        load_episodes_file(aug)
+    aug.write_text(json.dumps({"paths": items}))
+    with pytest.raises(ValueError, match=rf"{re.escape(str(aug))}: expected a list of paths, got dict"):
+        load_episodes_file(aug)
 
 
 @pytest.mark.parametrize("heading_deg, col", [(0.0, 0), (14.9, 0), (15.0, 1), (44.0, 1), (345.0, 0),

@@ -3,6 +3,7 @@ same topological map the agent builds in the built-in harness, byte-identical an
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -164,6 +165,18 @@ def test_path_that_leaves_the_graph_names_the_instruction(tmp_path, data_dir):
     source = augmentation_source(aug, data_dir, "bad")
     with pytest.raises(ValueError, match=f"instruction {items[0]['path_id']}_0: .*not observed"):
         build_sap(SapBuildConfig(sources=(source,)), tmp_path / "out")
+
+
+def test_bad_augmentation_entry_names_the_augmentation_file(tmp_path, data_dir):
+    """Validation errors name the user's file and path_id, not an intermediate copy or link."""
+    items = json.loads((data_dir / "r2r" / "R2R_val_seen.json").read_text())[:3]
+    items[1]["path"][-1] = "not_a_viewpoint"
+    aug = tmp_path / "bad_vp.json"
+    aug.write_text(json.dumps(items))
+    source = augmentation_source(aug, data_dir, "bad_vp")
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(aug))}: path_id {items[1]['path_id']}: viewpoint 'not_a_viewpoint'"):
+        build_sap(SapBuildConfig(sources=(source,)), tmp_path / "out")
+    assert not (tmp_path / "out" / MANIFEST_FILENAME).exists()  # refused before anything is written
 
 
 def test_build_sap_command_line(tmp_path, data_dir, capsys):
