@@ -1,6 +1,6 @@
 """The ``tagavlm demo`` and ``tagavlm plot`` subcommands (registered by ``harness_adapters.cli``).
 
-    tagavlm demo [--config eval_configs/demo.yaml] [--set key=value ...] [--cache DIR] [--output DIR]
+    tagavlm demo [--config eval_configs/demo.yaml] [--set key=value ...] [--cache DIR] [--output DIR] [--retrain]
     tagavlm plot --results RUN/results.jsonl --data-dir DIR --output OUT [--episodes N] [--split S]
 
 ``demo`` runs the embedded end-to-end demo (synthetic world → SAP samples → tiny TagaVLM training
@@ -68,7 +68,8 @@ def add_demo_command(subparsers: argparse._SubParsersAction) -> argparse.Argumen
     parser.add_argument("--cache", type=Path, default=None,
                         help="cache folder for the world, samples and checkpoints "
                              "(default: $TAGAVLM_CACHE or .cache/demo)")
-    parser.add_argument("--output", type=Path, default=None, help="report folder (default: runs/demo)")
+    parser.add_argument("--output", type=Path, default=None,
+                        help="output folder: evaluation runs in runs/, the report in report/ (default: runs/demo)")
     parser.add_argument("--retrain", action="store_true", help="ignore cached checkpoints and train again")
     parser.set_defaults(func=run_demo_command)
     return parser

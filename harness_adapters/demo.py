@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from tagavlm_plugin.config_utils import ConfigError, load_config, to_dict
+from tagavlm_plugin.config_utils import ConfigError, apply_overrides, from_dict, read_yaml, to_dict
 from tagavlm_plugin.prompt import PromptConfig
 
 from harness_adapters.synthetic.render import RenderConfig
@@ -176,13 +176,32 @@ class DemoConfig:
 
 def load_demo_config(path: str | os.PathLike | None = None, overrides: list[str] | None = None,
                      cache_dir: Path | None = None, output_dir: Path | None = None) -> DemoConfig:
-    """The demo config from an optional YAML file, ``key=value`` overrides, and the CLI folders."""
-    base: dict[str, Any] = {}
+    """The demo config: :class:`DemoConfig` defaults, then an optional YAML file, then ``key=value``
+    overrides, then the CLI folders.
+
+    Layered on the defaults (not on empty sections) so that ``--set world.seen_houses=4`` keeps
+    the demo's other world fields instead of falling back to ``WorldConfig``'s own defaults.
+    """
+    data = to_dict(DemoConfig())
+    if path is not None:
+        data = _merged(data, read_yaml(path))
+    data = apply_overrides(data, list(overrides or []))
     if cache_dir is not None:
-        base["cache_dir"] = str(cache_dir)
+        data["cache_dir"] = str(cache_dir)
     if output_dir is not None:
-        base["output_dir"] = str(output_dir)
-    return load_config(DemoConfig, path, overrides, base=base)
+        data["output_dir"] = str(output_dir)
+    try:
+        return from_dict(DemoConfig, data)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}" if path is not None else str(exc)) from None
+
+
+def _merged(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
+    """``update`` laid over ``base``, section by section (mappings merge, other values replace)."""
+    out = dict(base)
+    for key, value in update.items():
+        out[key] = _merged(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+    return out
 
 
 def _hash(payload: Any) -> str:

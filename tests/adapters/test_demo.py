@@ -44,6 +44,19 @@ def test_shipped_preset_equals_the_code_defaults():
     assert to_dict(load_demo_config(path)) == to_dict(DemoConfig())
 
 
+def test_an_override_keeps_the_other_preset_fields_of_its_section(tmp_path):
+    default = DemoConfig()
+    cfg = load_demo_config(None, ["world.seen_houses=3", "train.lr=0.5"], cache_dir=tmp_path / "c")
+    assert cfg.world.seen_houses == 3 and cfg.train.lr == 0.5
+    assert cfg.world.unseen_houses == default.world.unseen_houses
+    assert cfg.world.path_nodes == default.world.path_nodes
+    assert cfg.train.max_steps == default.train.max_steps
+    assert cfg.resolved_cache_dir() == tmp_path / "c"
+    partial = tmp_path / "partial.yaml"
+    partial.write_text("# tagavlm demo --config partial.yaml\nworld:\n  seen_houses: 5\n")
+    assert load_demo_config(partial).world.unseen_houses == default.world.unseen_houses
+
+
 def test_bad_demo_fields_are_named():
     with pytest.raises(ConfigError, match="train.max_step"):
         load_demo_config(None, ["train.max_step=3"])
