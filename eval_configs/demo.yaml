@@ -8,20 +8,20 @@
 # The values equal the defaults of harness_adapters.demo.DemoConfig (a test checks it).
 world:
   seed: 0
-  seen_houses: 12
+  seen_houses: 40          # many houses, few paths each: 12 x 16 paths let the model memorise layouts
   unseen_houses: 8
-  train_paths_per_house: 16
-  val_paths_per_house: 6
+  train_paths_per_house: 6
+  val_paths_per_house: 6   # 8 x 6 paths x 3 instructions = 144 val_unseen episodes
 model:
   vocab_size: 1024
   vision: {hidden_size: 64, intermediate_size: 128, num_hidden_layers: 3, num_attention_heads: 4,
            image_size: 48, patch_size: 8}
   text: {hidden_size: 128, intermediate_size: 256, num_hidden_layers: 3, num_attention_heads: 4,
          num_key_value_heads: 2, max_position_embeddings: 4096}
-  pool_stride: 2
+  pool_stride: 3            # 6x6 patches -> 2x2 + newline = 5 visual tokens per node image
   star_init: zero
 train:
-  max_steps: 600
+  max_steps: 400            # about 4 minutes per model on 2 CPU cores
   lr: 0.001
   warmup_ratio: 0.05
   weight_decay: 0.01
@@ -36,4 +36,8 @@ eval:
   batch_size: 8
   plot_episodes: 4
   seed: 0
+prompt:
+  # Trained from scratch, the model gets nothing from the default system prompt's long rules, which
+  # were 290 of ~520 tokens per sample; the same PromptConfig drives training and the agent.
+  system_prompt: "You are a navigation agent. Follow the instruction in <nav></nav>. Answer <node>i</node> to go to node i, or <stop>."
 output_dir: runs/demo

@@ -78,8 +78,9 @@ class DemoModelSection:
         "num_key_value_heads": 2, "max_position_embeddings": 4096,
     })
     """Qwen2 overrides (``presets.TINY_TEXT``); ``vocab_size`` comes from the tokenizer."""
-    pool_stride: int = 2
-    """6x6 grid pooled with stride 2 -> 3x3 + newline = 10 visual tokens per node image."""
+    pool_stride: int = 3
+    """6x6 grid pooled with stride 3 -> 2x2 + newline = 5 visual tokens per node image (stride 2,
+    10 tokens, trained slower and no better in the step budget)."""
     star_init: str = "zero"
     """STAR starts as the plain model (``zero``) or from N(0, 0.02) (``normal``)."""
 
@@ -97,7 +98,8 @@ class DemoModelSection:
 class DemoTrainSection:
     """The SAP recipe's optimisation for both model variants (``training.config.TrainConfig``)."""
 
-    max_steps: int = 600
+    max_steps: int = 400
+    """About 4 minutes per model on 2 CPU cores (0.55-0.65 s per step of 16 samples)."""
     lr: float = 1e-3
     """Much larger than the paper's 1e-5: training from scratch, not fine-tuning."""
     warmup_ratio: float = 0.05
@@ -146,8 +148,22 @@ class DemoEvalSection:
             raise ConfigError(f"eval.plot_episodes: must be >= 0, got {self.plot_episodes}")
 
 
+DEMO_SYSTEM_PROMPT = ("You are a navigation agent. Follow the instruction in <nav></nav>. "
+                      "Answer <node>i</node> to go to node i, or <stop>.")
+"""The demo's short system prompt. The model is trained from scratch, so the default prompt's long
+role/rules text carries no information for it, yet it was 290 of the ~520 tokens of a sample:
+replacing it (a ``PromptConfig`` field, used identically by training and the agent) halves the
+cost of a training step."""
+
+
+def _default_prompt() -> PromptConfig:
+    return PromptConfig(system_prompt=DEMO_SYSTEM_PROMPT)
+
+
 def _default_world() -> WorldConfig:
-    return WorldConfig(seed=0, seen_houses=12, unseen_houses=8, train_paths_per_house=16, val_paths_per_house=6,
+    # Many houses with few paths each: with 12 houses x 16 paths the model memorised layouts
+    # (val_seen SR twice its val_unseen SR); 40 x 6 gives the same sample count with more variety.
+    return WorldConfig(seed=0, seen_houses=40, unseen_houses=8, train_paths_per_house=6, val_paths_per_house=6,
                        render=RenderConfig())
 
 
@@ -160,7 +176,7 @@ class DemoConfig:
     model: DemoModelSection = field(default_factory=DemoModelSection)
     train: DemoTrainSection = field(default_factory=DemoTrainSection)
     eval: DemoEvalSection = field(default_factory=DemoEvalSection)
-    prompt: PromptConfig = field(default_factory=PromptConfig)
+    prompt: PromptConfig = field(default_factory=_default_prompt)
     """INP variant, shared by training and the agent (the same builder makes both prompts)."""
     cache_dir: Path | None = None
     """World, samples, tokenizer and checkpoints; default ``$TAGAVLM_CACHE`` or ``.cache/demo``."""
