@@ -43,7 +43,7 @@ SPLITS = ("train", "val_seen", "val_unseen")
 """Annotation files written (R2R's test split has no ground truth, so none is generated)."""
 INSTRUCTIONS_PER_PATH = 3
 """R2R has three instructions per path."""
-WORLD_FORMAT_VERSION = 1
+WORLD_FORMAT_VERSION = 2
 """Bumped when the generator's output changes for the same config (invalidates cached worlds)."""
 PATH_TIE_MARGIN_M = 0.05
 """A path is kept only if every other route between its ends is longer by at least this, so
