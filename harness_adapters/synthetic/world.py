@@ -50,6 +50,9 @@ PATH_TIE_MARGIN_M = 0.05
 float32 positions in the harness cannot make a different route the shortest."""
 PANORAMA_JPEG_QUALITY = 95
 """Quality of the skybox-layout panorama jpgs."""
+_VIEW_SAVE_OPTIONS: dict[str, dict] = {"png": {"compress_level": 1}, "jpg": {}}
+"""Encoder options of the discrete views: png is lossless at any level, and level 1 writes about
+three times faster than the default 6 (world generation is a large part of ``make demo``)."""
 SAMPLE_TRIES_PER_PATH = 50
 """Random (start, goal) draws per wanted path before a house is declared too small."""
 
@@ -240,7 +243,7 @@ def _write_images(house: House, images_dir: Path, cfg: WorldConfig) -> None:
         vp_dir = scan_dir / vp.image_id
         vp_dir.mkdir(parents=True, exist_ok=True)
         for ix in range(NUM_VIEWS):
-            Image.fromarray(views[ix]).save(vp_dir / f"{ix}.{cfg.image_ext}")
+            Image.fromarray(views[ix]).save(vp_dir / f"{ix}.{cfg.image_ext}", **_VIEW_SAVE_OPTIONS[cfg.image_ext])
         pano = render_skybox(scene, vp, cfg.render)  # (S, 6·S, 3)
         Image.fromarray(pano).save(sky_dir / f"{vp.image_id}{SKYBOX_SUFFIX}", quality=PANORAMA_JPEG_QUALITY)
 
