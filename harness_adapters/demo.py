@@ -57,6 +57,9 @@ HASH_CHARS = 12
 TOKENIZER_PROMPT_SAMPLES = 400
 """SAP samples whose full prompt text is added to the tokenizer's training text (the system prompt
 and the node markup then become a few tokens each); instructions are all added."""
+MAX_RENDER_WORKERS = 4
+"""Processes that render the world's houses (one per core up to this); every house is a function of
+``(seed, index)``, so the images are the same bytes for any count."""
 ALL_TRAINABLE = ["vision_tower", "projector", "image_newline", "llm", "star"]
 """Nothing is pretrained in the demo, so every part is trained (the paper freezes SigLIP)."""
 
@@ -270,7 +273,8 @@ def ensure_world_cached(cfg: DemoConfig, cache: Path) -> Any:
     """The world of ``cfg.world`` under ``cache/world/{fingerprint}`` (generated when missing)."""
     from harness_adapters.synthetic.world import ensure_world
 
-    return ensure_world(cache / "world" / cfg.world.fingerprint(), cfg.world)
+    workers = max(1, min(MAX_RENDER_WORKERS, os.cpu_count() or 1))  # the files do not depend on it
+    return ensure_world(cache / "world" / cfg.world.fingerprint(), cfg.world, workers=workers)
 
 
 def ensure_sap_samples(world: Any, cache: Path) -> tuple[Path, bool]:
