@@ -85,3 +85,71 @@ def run_demo_command(args: argparse.Namespace) -> int:
     print()
     print(f"report: {result.report.html}")
     return 0
+
+
+def add_decisions_command(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register ``tagavlm decisions``; the parser's ``func`` runs it and returns the exit code."""
+    parser = subparsers.add_parser(
+        "decisions",
+        help="teacher-forced decision accuracy of a checkpoint (with images, blanked images, zero distances)",
+        description="Score every valid answer of SAP samples of a split with the checkpoint (what the agent's "
+                    "constrained decoding compares) and report how often the best one is the label, per "
+                    "decision kind and input mode. Much less noisy than a closed-loop success rate.",
+    )
+    parser.add_argument("--checkpoint", required=True, type=Path, help="a checkpoint folder in our HF format")
+    parser.add_argument("--data-dir", required=True, type=Path,
+                        help="folder with r2r/ and connectivity/ (a synthetic world also gives its images and rooms)")
+    parser.add_argument("--split", default="val_unseen", help="annotation split (default: val_unseen)")
+    parser.add_argument("--samples", type=int, default=300, help="decisions to score (default: 300)")
+    parser.add_argument("--max-instructions", type=int, default=150,
+                        help="instructions of the split cut into SAP samples first (default: 150)")
+    parser.add_argument("--modes", default=",".join(("images", "blank", "no_distances")),
+                        help="comma-separated subset of images,blank,no_distances")
+    parser.add_argument("--image-store-kind", default=None, help="image store kind (not needed for a synthetic world)")
+    parser.add_argument("--image-store-path", type=Path, default=None, help="image store path")
+    parser.add_argument("--views-path", type=Path, default=None, help="discrete views of a skybox store")
+    parser.add_argument("--config", type=Path, default=None,
+                        help="demo YAML whose prompt section the checkpoint was trained with (default: the demo preset)")
+    parser.add_argument("--set", action="append", default=[], dest="overrides", metavar="KEY=VALUE",
+                        help="override a field of that config, e.g. --set prompt.layout=images_first")
+    parser.add_argument("--output", type=Path, default=None, help="also write the report as JSON here")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the sample draw")
+    parser.set_defaults(func=run_decisions_command)
+    return parser
+
+
+def run_decisions_command(args: argparse.Namespace) -> int:
+    import json
+
+    from harness_adapters.decisions import probe_checkpoint
+    from harness_adapters.demo import load_demo_config
+    from tagavlm_plugin.image_stores import ImageStoreConfig
+
+    if args.samples < 1 or args.max_instructions < 1:
+        print("tagavlm decisions: --samples and --max-instructions must be >= 1", file=sys.stderr)
+        return 2
+    if not (args.checkpoint / "config.json").is_file():
+        print(f"tagavlm decisions: no checkpoint (config.json) in {args.checkpoint}", file=sys.stderr)
+        return 2
+    modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    cfg = load_demo_config(args.config, args.overrides)
+    if args.image_store_kind is not None:
+        store = ImageStoreConfig(kind=args.image_store_kind, path=args.image_store_path, views_path=args.views_path,
+                                 cache_size=4096)
+    elif (args.data_dir / "world.json").is_file():
+        from harness_adapters.synthetic.world import load_world
+
+        store = load_world(args.data_dir).image_store_config(cache_size=4096)
+    else:
+        print(f"tagavlm decisions: {args.data_dir} is not a synthetic world; give --image-store-kind and "
+              "--image-store-path", file=sys.stderr)
+        return 2
+    report = probe_checkpoint(args.checkpoint, args.data_dir, args.split, store, cfg.prompt,
+                              max_instructions=args.max_instructions, max_samples=args.samples, modes=modes,
+                              seed=args.seed)
+    print(report.markdown())
+    if args.output is not None:
+        args.output.parent.mkdir(parents=True, exist_ok=True)
+        args.output.write_text(json.dumps(report.to_json(), indent=2) + "\n", encoding="utf-8")
+        print(f"wrote {args.output}")
+    return 0

@@ -1,0 +1,188 @@
+"""Teacher-forced decision accuracy of a checkpoint on SAP samples (``tagavlm decisions``).
+
+Closed-loop success rates on a few hundred episodes move by several points between runs that differ
+only in luck, so they are a poor guide when a model is being improved. This probe asks the model the
+single-step questions it was trained on — the prompt of a ground-truth prefix, answered by every
+answer of its valid action space — and counts how often the best-scored answer is the label. The
+score of an answer is the summed log-probability of its tokens after the prompt, exactly what the
+agent's constrained decoding compares, so an answer the agent would pick is the answer counted here.
+
+Each decision is counted once per *mode*: ``images`` (as trained), ``blank`` (every node image
+replaced by black pixels: how much of the accuracy the images carry) and ``no_distances`` (all node
+distances zero: how much STAR-Att's input carries). Decisions are split into ``stop`` (the label is
+stop) and ``move``; on a synthetic world (``world.json`` with floor plans) moves are split further
+into ``move_cross_room`` and ``move_within_room``. ``chance`` is the mean of 1 / (valid answers).
+
+    tagavlm decisions --checkpoint CKPT --data-dir WORLD --split val_unseen --image-store-kind skybox ...
+
+or, for a demo world and checkpoint, ``harness_adapters.decisions.probe_demo_checkpoint``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import random
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+MODES = ("images", "blank", "no_distances")
+"""What the model sees: as trained, all images black, all node distances zero."""
+KINDS = ("stop", "move", "move_cross_room", "move_within_room")
+
+
+@dataclass
+class DecisionCounts:
+    """Decisions of one kind in one mode."""
+
+    n: int = 0
+    correct: int = 0
+    chance: float = 0.0
+    """Sum of 1 / (valid answers) over the decisions (divide by ``n`` for the chance rate)."""
+
+    def add(self, correct: bool, num_answers: int) -> None:
+        self.n += 1
+        self.correct += int(correct)
+        self.chance += 1.0 / num_answers
+
+    def to_json(self) -> dict[str, Any]:
+        return {"n": self.n, "accuracy": self.correct / self.n if self.n else None,
+                "chance": self.chance / self.n if self.n else None}
+
+
+@dataclass
+class DecisionReport:
+    """Accuracy per mode and decision kind; ``to_json()`` is what the CLI writes."""
+
+    split: str
+    samples: int
+    counts: dict[str, dict[str, DecisionCounts]] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"split": self.split, "samples": self.samples,
+                "accuracy": {mode: {kind: c.to_json() for kind, c in kinds.items() if c.n}
+                             for mode, kinds in self.counts.items()}}
+
+    def markdown(self) -> str:
+        """One row per decision kind, one accuracy column per mode (rates ×100)."""
+        modes = list(self.counts)
+        kinds = [k for k in KINDS if any(self.counts[m][k].n for m in modes)]
+        lines = ["| decision | n | " + " | ".join(modes) + " | chance |",
+                 "| --- | ---: | " + " | ".join("---:" for _ in modes) + " | ---: |"]
+        for kind in kinds:
+            first = self.counts[modes[0]][kind]
+            cells = []
+            for mode in modes:
+                c = self.counts[mode][kind]
+                cells.append(f"{100.0 * c.correct / c.n:.1f}" if c.n else "-")
+            lines.append(f"| {kind} | {first.n} | " + " | ".join(cells) + f" | {100.0 * first.chance / first.n:.1f} |")
+        return "\n".join(lines)
+
+
+def room_lookup(data_dir: str | Path) -> dict[tuple[str, str], int] | None:
+    """(scan, viewpoint) -> room index from a synthetic world's ``world.json``; None for other data."""
+    meta_path = Path(data_dir) / "world.json"
+    if not meta_path.is_file():
+        return None
+    meta = json.loads(meta_path.read_text(encoding="utf-8"))
+    houses = meta.get("houses")
+    if not isinstance(houses, dict):
+        return None
+    return {(scan, vp["image_id"]): int(vp["room"]) for scan, house in houses.items() for vp in house["viewpoints"]}
+
+
+def _answer_log_probs(model: Any, batch: Any, blank: bool, no_distances: bool) -> list[float]:
+    """Summed log-probability of each row's answer tokens after its prompt."""
+    import torch
+
+    inputs = batch.model_inputs("cpu")
+    if blank:
+        inputs["pixel_values"] = torch.zeros_like(inputs["pixel_values"])
+    if no_distances:
+        inputs["node_distances"] = torch.zeros_like(inputs["node_distances"])
+    width = batch.answer_width
+    with torch.no_grad():
+        logits = model(**inputs, logits_to_keep=width + 1).logits[:, :-1, :].float()  # (B, W, V)
+    targets = batch.labels[:, -width:]  # (B, W)
+    log_probs = torch.log_softmax(logits, dim=-1)
+    mask = targets >= 0
+    picked = log_probs.gather(-1, targets.clamp(min=0).unsqueeze(-1)).squeeze(-1)  # (B, W)
+    return (picked * mask).sum(-1).tolist()
+
+
+def probe_decisions(model: Any, tokenizer: Any, image_store: Any, sap_paths: Sequence[str | Path], split: str,
+                    prompt_config: Any = None, max_samples: int = 300, modes: Iterable[str] = MODES,
+                    rooms: dict[tuple[str, str], int] | None = None, seed: int = 0,
+                    rows_per_forward: int = 32) -> DecisionReport:
+    """Accuracy of ``model`` on up to ``max_samples`` SAP samples drawn (seeded) from ``sap_paths``."""
+    from tagavlm_plugin.training.collator import SapCollator
+    from tagavlm_plugin.training.dataset import SapDataset
+
+    modes = list(modes)
+    unknown = [m for m in modes if m not in MODES]
+    if unknown or not modes:
+        raise ValueError(f"modes: {unknown or modes!r} not a non-empty subset of {list(MODES)}")
+    if max_samples < 1:
+        raise ValueError(f"max_samples must be >= 1, got {max_samples}")
+    model.eval()
+    collator = SapCollator.for_model(tokenizer, model.config, image_store, max_length=1 << 20)
+    dataset = SapDataset(list(sap_paths), prompt_config)
+    try:
+        order = list(range(len(dataset)))
+        random.Random(seed).shuffle(order)
+        chosen = order[:max_samples]
+        report = DecisionReport(split=split, samples=len(chosen),
+                                counts={m: {k: DecisionCounts() for k in KINDS} for m in modes})
+        for index in chosen:
+            example = dataset[index]
+            prompt = example.prompt
+            targets = list(prompt.valid_targets.values())  # stop (None) first
+            answers = [prompt.answer_text(t) for t in targets]
+            label = answers.index(example.answer)
+            variants = [dataclasses.replace(example, answer=a) for a in answers]
+            kinds = ["stop"] if targets[label] is None else ["move"]
+            if rooms is not None and targets[label] is not None:
+                here = rooms[(example.scan, example.sample.viewpoint)]
+                there = rooms[(example.scan, targets[label])]
+                kinds.append("move_cross_room" if here != there else "move_within_room")
+            for mode in modes:
+                scores: list[float] = []
+                for start in range(0, len(variants), rows_per_forward):
+                    batch = collator(variants[start:start + rows_per_forward])
+                    scores += _answer_log_probs(model, batch, mode == "blank", mode == "no_distances")
+                best = max(range(len(scores)), key=lambda i: (scores[i], -i))
+                for kind in kinds:
+                    report.counts[mode][kind].add(best == label, len(answers))
+        return report
+    finally:
+        dataset.close()
+
+
+def probe_checkpoint(checkpoint: str | Path, data_dir: str | Path, split: str, image_store_config: Any,
+                     prompt_config: Any = None, max_instructions: int | None = 150, max_samples: int = 300,
+                     modes: Iterable[str] = MODES, work_dir: str | Path | None = None, seed: int = 0) -> DecisionReport:
+    """Build SAP samples of ``split`` of ``data_dir`` (first ``max_instructions``) into ``work_dir``
+    (default: a temporary folder) and probe ``checkpoint`` on them."""
+    import tempfile
+
+    import torch
+
+    from harness_adapters.builtin.sap_builder import SapBuildConfig, build_sap, r2r_split_source
+    from tagavlm_plugin.checkpoints import load_tagavlm
+    from tagavlm_plugin.image_stores import open_image_store
+
+    model, tokenizer = load_tagavlm(Path(checkpoint))
+    model = model.to(torch.float32)
+    store = open_image_store(image_store_config)
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(work_dir) if work_dir is not None else Path(tmp) / "sap"
+        build_sap(SapBuildConfig(sources=(r2r_split_source(Path(data_dir), split),), max_instructions=max_instructions),
+                  folder)
+        try:
+            return probe_decisions(model, tokenizer, store, [folder], split, prompt_config, max_samples, modes,
+                                   rooms=room_lookup(data_dir), seed=seed)
+        finally:
+            store.close()
+
+
+__all__ = ["KINDS", "MODES", "DecisionCounts", "DecisionReport", "probe_checkpoint", "probe_decisions", "room_lookup"]

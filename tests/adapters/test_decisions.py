@@ -1,0 +1,118 @@
+"""``tagavlm decisions``: teacher-forced decision accuracy, its bookkeeping and its CLI."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from harness_adapters import decisions
+from harness_adapters.builtin.sap_builder import SapBuildConfig, build_sap, r2r_split_source
+from harness_adapters.cli import main
+from harness_adapters.synthetic import RenderConfig, WorldConfig, generate_world
+from tagavlm_plugin.image_stores import open_image_store
+from tagavlm_plugin.modeling import TagaVLMForConditionalGeneration
+from tagavlm_plugin.presets import tiny_config, tiny_tokenizer
+from tagavlm_plugin.prompt import PromptConfig
+
+WORLD = WorldConfig(seed=3, seen_houses=2, unseen_houses=1, train_paths_per_house=3, val_paths_per_house=2,
+                    render=RenderConfig(view_width=32, view_height=24, skybox_face=24))
+PROMPT = PromptConfig(system_prompt="Navigate.")
+SAMPLES = 100
+"""More than the samples of 2 instructions: every sample is probed, so stops and moves are both there."""
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    root = tmp_path_factory.mktemp("decisions")
+    world = generate_world(root / "world", WORLD)
+    sap = root / "sap"
+    build_sap(SapBuildConfig(sources=(r2r_split_source(world.root, "train"),), max_instructions=2), sap)
+    torch.manual_seed(0)
+    model = TagaVLMForConditionalGeneration(tiny_config(star_init="normal")).eval()
+    store = open_image_store(world.image_store_config(cache_size=256))
+    yield world, sap, model, tiny_tokenizer(), store
+    store.close()
+
+
+def _probe(setup, **kwargs):
+    world, sap, model, tokenizer, store = setup
+    return decisions.probe_decisions(model, tokenizer, store, [sap], "train", PROMPT, max_samples=SAMPLES,
+                                     rooms=decisions.room_lookup(world.root), **kwargs)
+
+
+def test_counts_add_up_and_are_deterministic(setup):
+    report = _probe(setup)
+    _, sap, _, _, _ = setup
+    total = sum(1 for _ in (sap / "samples.jsonl").open())
+    assert list(report.counts) == list(decisions.MODES) and report.samples == total
+    for mode, kinds in report.counts.items():
+        assert kinds["stop"].n + kinds["move"].n == total, mode
+        assert kinds["move_cross_room"].n + kinds["move_within_room"].n == kinds["move"].n
+        for c in kinds.values():
+            assert 0 <= c.correct <= c.n and (c.n == 0 or 0 < c.chance <= c.n)
+    assert report.counts["images"]["stop"].n > 0 and report.counts["images"]["move"].n > 0
+    assert _probe(setup).to_json() == report.to_json()
+    table = report.markdown()
+    assert table.splitlines()[0] == "| decision | n | images | blank | no_distances | chance |"
+    assert "| move_within_room |" in table or "| move_cross_room |" in table
+
+
+def test_the_label_is_what_is_counted(setup, monkeypatch):
+    # a scorer that always prefers the first valid answer (stop) is right on every stop and wrong on every move
+    def stop_first(model, batch, blank, no_distances):
+        return [-float(i) for i in range(batch.input_ids.shape[0])]
+
+    monkeypatch.setattr(decisions, "_answer_log_probs", stop_first)
+    report = _probe(setup, modes=["images"])
+    counts = report.counts["images"]
+    assert counts["stop"].correct == counts["stop"].n > 0
+    assert counts["move"].correct == 0 and counts["move"].n > 0
+
+
+def test_blank_mode_changes_the_inputs_the_model_sees(setup):
+    world, sap, model, tokenizer, store = setup
+    seen = []
+    original = model.forward
+
+    def spy(*args, **kwargs):
+        seen.append(float(kwargs["pixel_values"].abs().sum()))
+        return original(*args, **kwargs)
+
+    model.forward = spy
+    try:
+        _probe(setup, modes=["blank"])
+        assert seen and all(total == 0.0 for total in seen)
+        seen.clear()
+        _probe(setup, modes=["images"])
+        assert seen and all(total > 0.0 for total in seen)
+    finally:
+        del model.forward
+
+
+def test_bad_arguments_are_named(setup):
+    with pytest.raises(ValueError, match="modes"):
+        _probe(setup, modes=["eyes"])
+    with pytest.raises(ValueError, match="max_samples"):
+        world, sap, model, tokenizer, store = setup
+        decisions.probe_decisions(model, tokenizer, store, [sap], "train", PROMPT, max_samples=0)
+    assert decisions.room_lookup(Path("/nonexistent")) is None
+
+
+def test_cli_writes_the_report(setup, tmp_path, capsys):
+    world, sap, model, tokenizer, store = setup
+    checkpoint = tmp_path / "ckpt"
+    model.save_pretrained(str(checkpoint))
+    tokenizer.save_pretrained(str(checkpoint))
+    out = tmp_path / "decisions.json"
+    code = main(["decisions", "--checkpoint", str(checkpoint), "--data-dir", str(world.root), "--split", "val_unseen",
+                 "--samples", "4", "--max-instructions", "2", "--modes", "images", "--output", str(out),
+                 "--set", "prompt.system_prompt=Navigate."])
+    assert code == 0
+    saved = json.loads(out.read_text())
+    assert saved["split"] == "val_unseen" and saved["samples"] == 4
+    assert set(saved["accuracy"]) == {"images"}
+    assert "| decision |" in capsys.readouterr().out
+    assert main(["decisions", "--checkpoint", str(tmp_path / "missing"), "--data-dir", str(world.root)]) == 2
+    assert main(["decisions", "--checkpoint", str(checkpoint), "--data-dir", str(tmp_path)]) == 2
