@@ -13,9 +13,9 @@ distances zero: how much STAR-Att's input carries). Decisions are split into ``s
 stop) and ``move``; on a synthetic world (``world.json`` with floor plans) moves are split further
 into ``move_cross_room`` and ``move_within_room``. ``chance`` is the mean of 1 / (valid answers).
 
-    tagavlm decisions --checkpoint CKPT --data-dir WORLD --split val_unseen --image-store-kind skybox ...
+    tagavlm decisions --checkpoint CKPT --data-dir .cache/demo/world/FINGERPRINT --split val_unseen
 
-or, for a demo world and checkpoint, ``harness_adapters.decisions.probe_demo_checkpoint``.
+or :func:`probe_checkpoint` / :func:`probe_decisions` from Python.
 """
 from __future__ import annotations
 
@@ -145,12 +145,13 @@ def probe_decisions(model: Any, tokenizer: Any, image_store: Any, sap_paths: Seq
                 here = rooms[(example.scan, example.sample.viewpoint)]
                 there = rooms[(example.scan, targets[label])]
                 kinds.append("move_cross_room" if here != there else "move_within_room")
+            scores: dict[str, list[float]] = {mode: [] for mode in modes}
+            for start in range(0, len(variants), rows_per_forward):
+                batch = collator(variants[start:start + rows_per_forward])  # images loaded once for all modes
+                for mode in modes:
+                    scores[mode] += _answer_log_probs(model, batch, mode == "blank", mode == "no_distances")
             for mode in modes:
-                scores: list[float] = []
-                for start in range(0, len(variants), rows_per_forward):
-                    batch = collator(variants[start:start + rows_per_forward])
-                    scores += _answer_log_probs(model, batch, mode == "blank", mode == "no_distances")
-                best = max(range(len(scores)), key=lambda i: (scores[i], -i))
+                best = max(range(len(answers)), key=lambda i: (scores[mode][i], -i))
                 for kind in kinds:
                     report.counts[mode][kind].add(best == label, len(answers))
         return report
