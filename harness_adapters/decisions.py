@@ -20,7 +20,6 @@ or :func:`probe_checkpoint` / :func:`probe_decisions` from Python.
 from __future__ import annotations
 
 import dataclasses
-import json
 import random
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -81,12 +80,11 @@ class DecisionReport:
 
 def room_lookup(data_dir: str | Path) -> dict[tuple[str, str], int] | None:
     """(scan, viewpoint) -> room index from a synthetic world's ``world.json``; None for other data."""
-    meta_path = Path(data_dir) / "world.json"
-    if not meta_path.is_file():
-        return None
-    meta = json.loads(meta_path.read_text(encoding="utf-8"))
-    houses = meta.get("houses")
-    if not isinstance(houses, dict):
+    from harness_adapters.synthetic.world import house_records
+
+    try:
+        houses = house_records(data_dir)
+    except (FileNotFoundError, KeyError):  # not a synthetic world
         return None
     return {(scan, vp["image_id"]): int(vp["room"]) for scan, house in houses.items() for vp in house["viewpoints"]}
 
