@@ -20,6 +20,7 @@ SUBCOMMANDS = (
     "harness_adapters.cli_demo:add_demo_command",  # demo
     "harness_adapters.cli_demo:add_plot_command",  # plot
     "harness_adapters.cli_demo:add_decisions_command",  # decisions
+    "harness_adapters.cli_demo:add_outcomes_command",  # outcomes
     "harness_adapters.cli_train:add_build_sap_command",  # build-sap
     "harness_adapters.cli_train:add_train_command",  # train
 )

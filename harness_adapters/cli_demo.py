@@ -1,7 +1,9 @@
-"""The ``tagavlm demo`` and ``tagavlm plot`` subcommands (registered by ``harness_adapters.cli``).
+"""The ``tagavlm demo``, ``plot``, ``decisions`` and ``outcomes`` subcommands (registered by ``harness_adapters.cli``).
 
     tagavlm demo [--config eval_configs/demo.yaml] [--set key=value ...] [--cache DIR] [--output DIR] [--retrain]
     tagavlm plot --results RUN/results.jsonl --data-dir DIR --output OUT [--episodes N] [--split S]
+    tagavlm decisions --checkpoint CKPT --data-dir DIR [--split S] [--samples N] [--output F]
+    tagavlm outcomes --results RUN/results.jsonl [--results ...] --data-dir DIR [--output F]
 
 ``demo`` runs the embedded end-to-end demo (synthetic world → SAP samples → tiny TagaVLM training
 → evaluation next to the baselines → report folder); ``plot`` draws the top-down episode maps
@@ -151,5 +153,51 @@ def run_decisions_command(args: argparse.Namespace) -> int:
     if args.output is not None:
         args.output.parent.mkdir(parents=True, exist_ok=True)
         args.output.write_text(json.dumps(report.to_json(), indent=2) + "\n", encoding="utf-8")
+        print(f"wrote {args.output}")
+    return 0
+
+
+def add_outcomes_command(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register ``tagavlm outcomes``; the parser's ``func`` runs it and returns the exit code."""
+    parser = subparsers.add_parser(
+        "outcomes",
+        help="where closed-loop episodes go wrong (first move, ground-truth moves followed, goal room reached)",
+        description="Read results files of the built-in harness next to the ground truth and count how far each "
+                    "agent followed the ground-truth path, how it stopped and, for the failures, whether it "
+                    "reached the goal's room (synthetic worlds). One column per results file.",
+    )
+    parser.add_argument("--results", required=True, type=Path, action="append", dest="results",
+                        help="per-episode results (JSON lines); repeat to compare agents side by side")
+    parser.add_argument("--name", action="append", default=None, dest="names",
+                        help="column name per --results (default: the results file's folder name)")
+    parser.add_argument("--data-dir", required=True, type=Path,
+                        help="folder with r2r/ and connectivity/ (a synthetic world adds the room rows)")
+    parser.add_argument("--split", default=None, help="annotation split of the episodes (default: search all)")
+    parser.add_argument("--output", type=Path, default=None, help="also write the counts as JSON here")
+    parser.set_defaults(func=run_outcomes_command)
+    return parser
+
+
+def run_outcomes_command(args: argparse.Namespace) -> int:
+    import json
+
+    from harness_adapters.outcomes import episode_outcomes, markdown
+
+    names = args.names or [path.parent.name or str(path) for path in args.results]
+    if len(names) != len(args.results):
+        print(f"tagavlm outcomes: {len(names)} --name for {len(args.results)} --results", file=sys.stderr)
+        return 2
+    reports = []
+    for name, path in zip(names, args.results):
+        try:
+            reports.append((name, episode_outcomes(path, args.data_dir, split=args.split)))
+        except (FileNotFoundError, KeyError, ValueError) as exc:
+            print(f"tagavlm outcomes: {exc}", file=sys.stderr)
+            return 2
+    print(markdown(reports))
+    if args.output is not None:
+        args.output.parent.mkdir(parents=True, exist_ok=True)
+        args.output.write_text(json.dumps({name: rep.to_json() for name, rep in reports}, indent=2) + "\n",
+                               encoding="utf-8")
         print(f"wrote {args.output}")
     return 0

@@ -1,0 +1,143 @@
+"""Where closed-loop episodes go wrong (``tagavlm outcomes``).
+
+A success rate says how many episodes ended within 3 m of the goal, not why the others did not.
+This reads a built-in-harness results file next to the ground truth and counts, over all episodes,
+how far the agent followed the ground-truth path (the first move, the leading moves that match)
+and how it stopped (before moving, with fewer moves than the ground truth); over the failures, how
+many passed within the success radius (oracle success) and, on a synthetic world whose floor plans
+say which room each viewpoint is in, how many entered or ended in the goal's room. Comparing two
+results files (an agent and the ``random`` baseline) shows whether a model navigates or is lucky.
+
+    tagavlm outcomes --results runs/demo/runs/tagavlm/results.jsonl --data-dir .cache/demo/world/FINGERPRINT
+
+or :func:`episode_outcomes` from Python.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+ROWS: tuple[tuple[str, str, str], ...] = (
+    # (field, label, denominator)
+    ("success", "success", "episodes"),
+    ("first_move_right", "first move on the ground truth", "episodes"),
+    ("gt_moves_followed", "ground-truth moves followed before the first deviation", "gt_moves"),
+    ("stopped_without_moving", "stopped without moving", "episodes"),
+    ("stopped_short", "stopped after fewer moves than the ground truth", "episodes"),
+    ("backtracked", "backtracked at least once", "episodes"),
+    ("failed_oracle_success", "failures that passed within the success radius", "failures"),
+    ("failed_entered_goal_room", "failures that entered the goal's room", "failures"),
+    ("failed_ended_in_goal_room", "failures that stopped in the goal's room", "failures"),
+)
+"""The rows of :meth:`OutcomeReport.markdown`: counted field, label, what it is a share of."""
+ROOM_FIELDS = ("failed_entered_goal_room", "failed_ended_in_goal_room")
+
+
+@dataclass
+class OutcomeReport:
+    """Counts over the episodes of one results file (rates: divide by the named denominator)."""
+
+    results: str
+    episodes: int = 0
+    failures: int = 0
+    gt_moves: int = 0
+    success: int = 0
+    first_move_right: int = 0
+    gt_moves_followed: int = 0
+    stopped_without_moving: int = 0
+    stopped_short: int = 0
+    backtracked: int = 0
+    failed_oracle_success: int = 0
+    failed_entered_goal_room: int | None = None
+    """None when the data has no floor plans (real R2R)."""
+    failed_ended_in_goal_room: int | None = None
+
+    def rate(self, name: str) -> float | None:
+        """``name`` as a percentage of its denominator (None when not counted or nothing to divide by)."""
+        for field_name, _, denominator in ROWS:
+            if field_name == name:
+                value, total = getattr(self, name), getattr(self, denominator)
+                return None if value is None or not total else 100.0 * value / total
+        raise KeyError(f"unknown outcome {name!r} (choose from {', '.join(r[0] for r in ROWS)})")
+
+    def to_json(self) -> dict[str, Any]:
+        return {"results": self.results, "episodes": self.episodes, "failures": self.failures,
+                "gt_moves": self.gt_moves,
+                "counts": {name: getattr(self, name) for name, _, _ in ROWS},
+                "rates": {name: self.rate(name) for name, _, _ in ROWS}}
+
+
+def markdown(reports: Sequence[tuple[str, OutcomeReport]]) -> str:
+    """One column per (name, report); rows a report did not count (rooms on real data) are left out."""
+    if not reports:
+        raise ValueError("markdown: no reports to show")
+    rows = [r for r in ROWS if any(getattr(rep, r[0]) is not None for _, rep in reports)]
+    lines = ["| outcome | of | " + " | ".join(name for name, _ in reports) + " |",
+             "| --- | --- | " + " | ".join("---:" for _ in reports) + " |"]
+    for field_name, label, denominator in rows:
+        cells = []
+        for _, rep in reports:
+            value, rate = getattr(rep, field_name), rep.rate(field_name)
+            cells.append("-" if value is None else f"{rate:.1f} ({value})" if rate is not None else f"- ({value})")
+        lines.append(f"| {label} | {denominator.replace('_', ' ')} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _followed(agent: Sequence[str], gt: Sequence[str]) -> int:
+    """Leading ground-truth moves the agent made in order, before its first deviation."""
+    count = 0
+    for k in range(1, min(len(agent), len(gt))):
+        if agent[k] != gt[k]:
+            break
+        count += 1
+    return count
+
+
+def episode_outcomes(results_path: str | Path, data_dir: str | Path, split: str | None = None) -> OutcomeReport:
+    """Count the outcomes of every episode of ``results_path`` (see the module docstring).
+
+    Ground truth and positions come from ``data_dir`` as for ``tagavlm plot``; room rows need a
+    synthetic world (``world.json``), else they stay None.
+    """
+    from harness_adapters.decisions import room_lookup
+    from harness_adapters.plotting import agent_hops, episode_maps_from_results, flatten_path
+
+    maps = episode_maps_from_results(results_path, data_dir, split=split)
+    if not maps:
+        raise ValueError(f"{results_path}: no episodes")
+    rooms = room_lookup(data_dir)
+    report = OutcomeReport(results=str(results_path))
+    if rooms is not None:
+        report.failed_entered_goal_room = report.failed_ended_in_goal_room = 0
+    for episode in maps:
+        if "SR" not in episode.metrics:
+            raise ValueError(f"{results_path}: episode {episode.instr_id} has no success metric")
+        agent = flatten_path(episode.agent_path)
+        gt = episode.gt_path
+        success = episode.metrics["SR"] > 0
+        report.episodes += 1
+        report.gt_moves += len(gt) - 1
+        report.success += int(success)
+        report.first_move_right += int(len(agent) > 1 and len(gt) > 1 and agent[1] == gt[1])
+        report.gt_moves_followed += _followed(agent, gt)
+        report.stopped_without_moving += int(len(agent) == 1)
+        report.stopped_short += int(len(agent) < len(gt))
+        report.backtracked += int(any(hop.backtrack for hop in agent_hops(episode.agent_path)))
+        if success:
+            continue
+        report.failures += 1
+        report.failed_oracle_success += int(episode.metrics.get("OSR", 0.0) > 0)
+        if rooms is not None:
+            try:
+                goal_room = rooms[(episode.scan, gt[-1])]
+                visited = [rooms[(episode.scan, vp)] for vp in agent]
+            except KeyError as exc:
+                raise KeyError(f"episode {episode.instr_id}: viewpoint {exc.args[0][1]} of {episode.scan} "
+                               f"is not in {Path(data_dir) / 'world.json'}") from None
+            report.failed_entered_goal_room += int(goal_room in visited)
+            report.failed_ended_in_goal_room += int(visited[-1] == goal_room)
+    return report
+
+
+__all__ = ["OutcomeReport", "episode_outcomes", "markdown", "ROWS"]
