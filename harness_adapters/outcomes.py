@@ -30,8 +30,7 @@ ROWS: tuple[tuple[str, str, str], ...] = (
     ("failed_entered_goal_room", "failures that entered the goal's room", "failures"),
     ("failed_ended_in_goal_room", "failures that stopped in the goal's room", "failures"),
 )
-"""The rows of :meth:`OutcomeReport.markdown`: counted field, label, what it is a share of."""
-ROOM_FIELDS = ("failed_entered_goal_room", "failed_ended_in_goal_room")
+"""The rows of :func:`markdown`: counted field, label, what it is a share of."""
 
 
 @dataclass
