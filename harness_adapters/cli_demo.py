@@ -89,6 +89,15 @@ def run_demo_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def _write_json_report(path: Path, payload: object) -> None:
+    """Write a command's report as indented JSON (parent folders created) and say where."""
+    import json
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(payload, indent=2) + "\n", encoding="utf-8")
+    print(f"wrote {path}")
+
+
 def add_decisions_command(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register ``tagavlm decisions``; the parser's ``func`` runs it and returns the exit code."""
     parser = subparsers.add_parser(
@@ -121,8 +130,6 @@ def add_decisions_command(subparsers: argparse._SubParsersAction) -> argparse.Ar
 
 
 def run_decisions_command(args: argparse.Namespace) -> int:
-    import json
-
     from harness_adapters.decisions import probe_checkpoint
     from harness_adapters.demo import load_demo_config
     from tagavlm_plugin.image_stores import ImageStoreConfig
@@ -151,9 +158,7 @@ def run_decisions_command(args: argparse.Namespace) -> int:
                               seed=args.seed)
     print(report.markdown())
     if args.output is not None:
-        args.output.parent.mkdir(parents=True, exist_ok=True)
-        args.output.write_text(json.dumps(report.to_json(), indent=2) + "\n", encoding="utf-8")
-        print(f"wrote {args.output}")
+        _write_json_report(args.output, report.to_json())
     return 0
 
 
@@ -179,8 +184,6 @@ def add_outcomes_command(subparsers: argparse._SubParsersAction) -> argparse.Arg
 
 
 def run_outcomes_command(args: argparse.Namespace) -> int:
-    import json
-
     from harness_adapters.outcomes import episode_outcomes, markdown
 
     names = args.names or [path.parent.name or str(path) for path in args.results]
@@ -196,8 +199,5 @@ def run_outcomes_command(args: argparse.Namespace) -> int:
             return 2
     print(markdown(reports))
     if args.output is not None:
-        args.output.parent.mkdir(parents=True, exist_ok=True)
-        args.output.write_text(json.dumps({name: rep.to_json() for name, rep in reports}, indent=2) + "\n",
-                               encoding="utf-8")
-        print(f"wrote {args.output}")
+        _write_json_report(args.output, {name: rep.to_json() for name, rep in reports})
     return 0
