@@ -4,8 +4,9 @@ A house is a connected set of cells of a small grid (so houses have irregular ou
 with a single door, i.e. dead ends); every cell is one rectangular room of a distinct type. Doors
 follow a random spanning tree of the adjacent rooms plus a few extra doors (loops). Viewpoints sit
 on a jittered grid inside each room, about ``VIEWPOINT_SPACING_M`` apart like Matterport sweeps,
-and the navigation edges are: neighbouring viewpoints of the same room, and one edge through each
-door between the viewpoints nearest to it on either side. Everything is drawn from one
+and the navigation edges are: neighbouring viewpoints of the same room (the four grid neighbours,
+plus the diagonal ones when asked for), and one edge through each door between the viewpoints
+nearest to it on either side. Everything is drawn from one
 ``numpy.random.Generator`` so a house is a pure function of its seed.
 """
 from __future__ import annotations
@@ -39,7 +40,8 @@ VIEWPOINT_WALL_MARGIN_M = 1.0
 MAX_VIEWPOINTS_PER_AXIS = 3
 """Cap of the per-room viewpoint grid along x and y."""
 DIAGONAL_EDGE_MAX_M = 3.6
-"""Diagonal neighbours of a room's viewpoint grid are connected when closer than this."""
+"""With ``diagonal_edges``, diagonal neighbours of a room's viewpoint grid are connected when closer
+than this."""
 LANDMARK_WALL_GAP_M = 0.25
 """Free space between a landmark and the wall it stands against."""
 LANDMARK_CLEARANCE_M = 0.6
@@ -342,8 +344,14 @@ def _place_landmarks(rng: np.random.Generator, rooms: list[Room], doors: list[Do
 
 def generate_house(rng: np.random.Generator, scan: str, *, n_rooms: int, grid: tuple[int, int],
                    room_size_m: tuple[float, float], landmarks_per_room: tuple[int, int],
-                   extra_door_prob: float, excluded_viewpoints: int, id_salt: int) -> House:
-    """One procedural house (see the module docstring); its navigation graph is connected."""
+                   extra_door_prob: float, excluded_viewpoints: int, id_salt: int,
+                   diagonal_edges: bool = False) -> House:
+    """One procedural house (see the module docstring); its navigation graph is connected.
+
+    ``diagonal_edges`` also links diagonal neighbours of a room's viewpoint grid. Without them the
+    candidates of a node inside a room lie ~90 degrees apart, so a doorway shows in the view towards
+    one of them (views are ~75 degrees wide); with them, neighbours 45 degrees apart often share it.
+    """
     rows, cols = grid
     if not 1 <= n_rooms <= min(rows * cols, len(ROOM_STYLES)):
         raise ValueError(f"n_rooms={n_rooms} must be in [1, {min(rows * cols, len(ROOM_STYLES))}] for grid {grid}")
@@ -370,7 +378,7 @@ def generate_house(rng: np.random.Generator, scan: str, *, n_rooms: int, grid: t
             by_cell[(gi, gj)] = len(viewpoints)
             viewpoints.append(Viewpoint(len(viewpoints), viewpoint_id(scan, len(viewpoints), id_salt), room.index, x, y))
         for (gi, gj), a in by_cell.items():
-            for di, dj in ((1, 0), (0, 1), (1, 1), (1, -1)):
+            for di, dj in ((1, 0), (0, 1), (1, 1), (1, -1)) if diagonal_edges else ((1, 0), (0, 1)):
                 b = by_cell.get((gi + di, gj + dj))
                 if b is None:
                     continue

@@ -81,6 +81,11 @@ class WorldConfig:
     """Inclusive range of landmark objects per room."""
     extra_door_prob: float = 0.25
     """Chance of a door on a shared wall beyond the spanning tree (creates loops)."""
+    diagonal_edges: bool = False
+    """Also connect diagonal neighbours of a room's viewpoint grid (``layout.generate_house``). Off,
+    a node's candidates inside a room are ~90 degrees apart and a doorway is in the view towards one
+    of them; on, 45-degree neighbours often share it, and the moves inside a room become much
+    harder to tell apart from the images (the README's demo section has the numbers)."""
     excluded_viewpoints_per_house: int = 1
     """Viewpoints with ``included = false`` (not navigable, like some Matterport sweeps)."""
     path_nodes: tuple[int, int] = (4, 7)
@@ -256,6 +261,7 @@ def build_house(cfg: WorldConfig, index: int) -> tuple[House, np.random.Generato
         rng, _scan_name(cfg.seed, index), n_rooms=n_rooms, grid=cfg.grid, room_size_m=cfg.room_size_m,
         landmarks_per_room=cfg.landmarks_per_room, extra_door_prob=cfg.extra_door_prob,
         excluded_viewpoints=cfg.excluded_viewpoints_per_house, id_salt=cfg.seed,
+        diagonal_edges=cfg.diagonal_edges,
     )
     return house, rng
 

@@ -102,6 +102,29 @@ def test_graphs_connected_and_excluded_sweeps_left_out(world):
     assert min(degrees) == 1
 
 
+def test_diagonal_edges_only_when_asked_for():
+    """Inside a room, edges join grid neighbours along x or y; ``diagonal_edges`` adds the diagonal
+    ones. Door edges (between rooms) may run at any angle either way."""
+    import dataclasses
+
+    def within_room_angles(cfg: WorldConfig) -> list[float]:
+        angles = []
+        for index in range(6):
+            house, _ = build_house(cfg, index)
+            vps = {vp.index: vp for vp in house.viewpoints}
+            for a, b in house.edges:
+                pa, pb = vps[a], vps[b]
+                if pa.room == pb.room and pa.included and pb.included:
+                    dx, dy = abs(pa.x - pb.x), abs(pa.y - pb.y)
+                    angles.append(math.degrees(math.atan2(min(dx, dy), max(dx, dy))))
+        return angles
+
+    straight = within_room_angles(SMALL)
+    assert not SMALL.diagonal_edges and straight and max(straight) < 25.0  # jitter only
+    diagonal = within_room_angles(dataclasses.replace(SMALL, diagonal_edges=True))
+    assert max(diagonal) > 35.0 and len(diagonal) > len(straight)
+
+
 def test_paths_are_unique_shortest_walks_and_splits_are_right(world):
     conn = Connectivity(world.root)
     seen, unseen = set(world.scans["train"]), set(world.scans["val_unseen"])
