@@ -8,20 +8,21 @@
 # The values equal the defaults of harness_adapters.demo.DemoConfig (a test checks it).
 world:
   seed: 0
-  seen_houses: 40          # many houses, few paths each: 12 x 16 paths let the model memorise layouts
-  unseen_houses: 8
-  train_paths_per_house: 6
-  val_paths_per_house: 6   # 8 x 6 paths x 3 instructions = 144 val_unseen episodes
+  seen_houses: 40
+  unseen_houses: 32
+  train_paths_per_house: 24  # paths are cheap (rendering is per house); 24 beat 6 and 12
+  val_paths_per_house: 6     # 32 x 6 paths x 3 instructions = 576 val_unseen episodes
+  diagonal_edges: false      # candidates inside a room ~90 degrees apart: a doorway shows in one view
 model:
   vocab_size: 1024
   vision: {hidden_size: 64, intermediate_size: 128, num_hidden_layers: 3, num_attention_heads: 4,
            image_size: 48, patch_size: 8}
   text: {hidden_size: 128, intermediate_size: 256, num_hidden_layers: 3, num_attention_heads: 4,
          num_key_value_heads: 2, max_position_embeddings: 4096}
-  pool_stride: 3            # 6x6 patches -> 2x2 + newline = 5 visual tokens per node image
+  pool_stride: 6            # 6x6 patches -> 1 + newline = 2 visual tokens per node image
   star_init: zero
 train:
-  max_steps: 400            # about 4 minutes per model on 2 CPU cores
+  max_steps: 600            # about 6 minutes on 2 CPU cores, both variants at once
   lr: 0.001
   warmup_ratio: 0.05
   weight_decay: 0.01
@@ -29,6 +30,7 @@ train:
   per_device_batch_size: 16
   seed: 0
   num_workers: 1
+  parallel: true            # both variants at once, one process each (~1.7x faster on 2 cores)
 eval:
   baselines: [random, stop, shortest]
   no_star_ablation: true

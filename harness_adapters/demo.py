@@ -81,9 +81,9 @@ class DemoModelSection:
         "num_key_value_heads": 2, "max_position_embeddings": 4096,
     })
     """Qwen2 overrides (``presets.TINY_TEXT``); ``vocab_size`` comes from the tokenizer."""
-    pool_stride: int = 3
-    """6x6 grid pooled with stride 3 -> 2x2 + newline = 5 visual tokens per node image (stride 2,
-    10 tokens, trained slower and no better in the step budget)."""
+    pool_stride: int = 6
+    """6x6 grid pooled with stride 6 -> 1 + newline = 2 visual tokens per node image: steps ~20%
+    faster than stride 3 (2x2 + newline = 5 tokens), which scored no better in the same steps."""
     star_init: str = "zero"
     """STAR starts as the plain model (``zero``) or from N(0, 0.02) (``normal``)."""
 
@@ -101,8 +101,8 @@ class DemoModelSection:
 class DemoTrainSection:
     """The SAP recipe's optimisation for both model variants (``training.config.TrainConfig``)."""
 
-    max_steps: int = 400
-    """About 4 minutes per model on 2 CPU cores (0.55-0.65 s per step of 16 samples)."""
+    max_steps: int = 600
+    """About 6 minutes on 2 CPU cores for both variants trained at once (``parallel``)."""
     lr: float = 1e-3
     """Much larger than the paper's 1e-5: training from scratch, not fine-tuning."""
     warmup_ratio: float = 0.05
@@ -112,6 +112,10 @@ class DemoTrainSection:
     seed: int = 0
     num_workers: int = 1
     """Background threads that collate the next step while the model trains."""
+    parallel: bool = True
+    """Train the model variants at the same time, one process each with an equal share of the cores
+    (on 2 cores: ~1.7x the steps per second of training them one after the other, since the tiny
+    model keeps one core busy far better than two). Off, or with one core, they train in turn."""
 
     def __post_init__(self) -> None:
         if self.max_steps < 1:
@@ -164,9 +168,11 @@ def _default_prompt() -> PromptConfig:
 
 
 def _default_world() -> WorldConfig:
-    # Many houses with few paths each: with 12 houses x 16 paths the model memorised layouts
-    # (val_seen SR twice its val_unseen SR); 40 x 6 gives the same sample count with more variety.
-    return WorldConfig(seed=0, seen_houses=40, unseen_houses=8, train_paths_per_house=6, val_paths_per_house=6,
+    # Paths are cheap (rendering is per house): 40 houses x 24 paths beat x 6 and x 12 in the same
+    # steps. 32 unseen houses x 6 paths x 3 instructions = 576 val_unseen episodes: with the 144 of
+    # 8 houses, seeds of the same training scored 7-24 SR (one path's three instructions mostly end
+    # alike, so the 144 episodes were ~48 independent ones).
+    return WorldConfig(seed=0, seen_houses=40, unseen_houses=32, train_paths_per_house=24, val_paths_per_house=6,
                        render=RenderConfig())
 
 
@@ -353,22 +359,32 @@ def train_config(cfg: DemoConfig, variant: str, world: Any, sap_folder: Path, to
 
 
 def train_key(cfg: DemoConfig, variant: str, world: Any, tokenizer: Path) -> str:
-    """Cache key of a trained model: everything that changes its weights."""
+    """Cache key of a trained model: everything that changes its weights (``train.parallel`` only
+    decides where it trains)."""
+    train = {k: v for k, v in to_dict(cfg.train).items() if k != "parallel"}
     return _hash({"variant": variant, "world": world.fingerprint, "tokenizer": tokenizer.name,
-                  "model": to_dict(cfg.model), "train": to_dict(cfg.train), "prompt": to_dict(cfg.prompt)})
+                  "model": to_dict(cfg.model), "train": train, "prompt": to_dict(cfg.prompt)})
+
+
+def train_run_dir(cfg: DemoConfig, variant: str, world: Any, tokenizer: Path, cache: Path) -> Path:
+    """The cache folder of one trained variant (its checkpoint is ``final/`` inside)."""
+    return cache / "train" / f"{variant}-{train_key(cfg, variant, world, tokenizer)}"
 
 
 def ensure_trained(cfg: DemoConfig, variant: str, world: Any, sap_folder: Path, tokenizer: Path, cache: Path,
-                   retrain: bool = False) -> tuple[Path, bool]:
+                   retrain: bool = False, progress_bar: bool = True) -> tuple[Path, bool]:
     """Train ``variant`` (or reuse its cached checkpoint); ``(checkpoint folder, was_cached)``."""
     from tagavlm_plugin.training.recipe import FINAL_DIRNAME, SapRecipe
 
-    run_dir = cache / "train" / f"{variant}-{train_key(cfg, variant, world, tokenizer)}"
+    run_dir = train_run_dir(cfg, variant, world, tokenizer, cache)
     final = run_dir / FINAL_DIRNAME
     if _is_done(run_dir) and not retrain:
         return final, True
     _fresh(run_dir)
-    recipe = SapRecipe(train_config(cfg, variant, world, sap_folder, tokenizer, run_dir))
+    config = train_config(cfg, variant, world, sap_folder, tokenizer, run_dir)
+    if not progress_bar:
+        config = dataclasses.replace(config, logging=dataclasses.replace(config.logging, progress_bar=False))
+    recipe = SapRecipe(config)
     started = time.perf_counter()
     try:
         recipe.setup()
@@ -377,6 +393,103 @@ def ensure_trained(cfg: DemoConfig, variant: str, world: Any, sap_folder: Path, 
         recipe.cleanup()
     _mark_done(run_dir, {"seconds": time.perf_counter() - started, "steps": cfg.train.max_steps})
     return final, False
+
+
+def usable_cores() -> int:
+    """CPU cores this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _train_worker(cfg: DemoConfig, variant: str, world: Any, sap_folder: Path, tokenizer: Path, cache: Path,
+                  retrain: bool, threads: int) -> tuple[Path, float]:
+    """One variant's training in a child process of :func:`train_variants`: (checkpoint, seconds)."""
+    import torch
+
+    torch.set_num_threads(threads)
+    started = time.perf_counter()
+    final, _ = ensure_trained(cfg, variant, world, sap_folder, tokenizer, cache, retrain, progress_bar=False)
+    return final, time.perf_counter() - started
+
+
+def _training_progress(cfg: DemoConfig, run_dirs: dict[str, Path]) -> str:
+    """``tagavlm 120/400, tagavlm_no_star 118/400`` from the runs' ``metrics.jsonl`` logs."""
+    parts = []
+    for variant, run_dir in run_dirs.items():
+        step = 0
+        try:
+            lines = (run_dir / "metrics.jsonl").read_text(encoding="utf-8").splitlines()
+            if lines:
+                step = int(json.loads(lines[-1]).get("step", 0))
+        except (OSError, ValueError):  # not written yet, or a line caught mid-write
+            pass
+        parts.append(f"{variant} {step}/{cfg.train.max_steps}")
+    return ", ".join(parts)
+
+
+def train_variants(cfg: DemoConfig, variants: list[str], world: Any, sap_folder: Path, tokenizer: Path,
+                   cache: Path, retrain: bool = False, log: Log | None = None,
+                   poll_s: float = 15.0) -> dict[str, tuple[Path, bool, float]]:
+    """Train (or reuse) every variant: ``variant -> (checkpoint, was_cached, seconds)``.
+
+    With ``cfg.train.parallel``, two or more variants to train and at least two cores, each trains
+    in its own process (``spawn``) with ``cores // variants`` threads, and progress is logged every
+    ``poll_s`` seconds from the runs' metrics logs. A variant that fails does not stop the others:
+    they finish and are cached, then a RuntimeError names every failed variant and its error.
+    """
+    log = log or _stderr_log
+    out: dict[str, tuple[Path, bool, float]] = {}
+    todo = []
+    for variant in variants:
+        run_dir = train_run_dir(cfg, variant, world, tokenizer, cache)
+        if _is_done(run_dir) and not retrain:
+            from tagavlm_plugin.training.recipe import FINAL_DIRNAME
+
+            out[variant] = (run_dir / FINAL_DIRNAME, True, 0.0)
+            log(f"train: {variant} cached ({run_dir})")
+        else:
+            todo.append(variant)
+    cores = usable_cores()
+    if not cfg.train.parallel or len(todo) < 2 or cores < 2:
+        for variant in todo:
+            log(f"train: {variant}, {cfg.train.max_steps} steps of {cfg.train.effective_batch_size} samples")
+            started = time.perf_counter()
+            final, _ = ensure_trained(cfg, variant, world, sap_folder, tokenizer, cache, retrain)
+            out[variant] = (final, False, time.perf_counter() - started)
+        return {v: out[v] for v in variants}
+
+    import multiprocessing
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    threads = max(1, cores // len(todo))
+    log(f"train: {', '.join(todo)} at the same time ({len(todo)} processes x {threads} thread"
+        f"{'s' if threads > 1 else ''}), {cfg.train.max_steps} steps of {cfg.train.effective_batch_size} samples each")
+    run_dirs = {v: train_run_dir(cfg, v, world, tokenizer, cache) for v in todo}
+    errors: list[tuple[str, BaseException]] = []
+    with ProcessPoolExecutor(max_workers=len(todo), mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {pool.submit(_train_worker, cfg, v, world, sap_folder, tokenizer, cache, retrain, threads): v
+                   for v in todo}
+        pending = set(futures)
+        while pending:
+            finished, pending = wait(pending, timeout=poll_s, return_when=FIRST_COMPLETED)
+            for future in finished:
+                variant = futures[future]
+                try:
+                    final, seconds = future.result()
+                except BaseException as exc:  # noqa: BLE001 - reported after the others finish
+                    errors.append((variant, exc))
+                    log(f"train: {variant} failed: {exc}")
+                    continue
+                out[variant] = (final, False, seconds)
+                log(f"train: {variant} done in {seconds:.0f} s")
+            if pending:
+                log(f"train: {_training_progress(cfg, {futures[f]: run_dirs[futures[f]] for f in pending})}")
+    if errors:
+        failed = "; ".join(f"{variant}: {exc}" for variant, exc in sorted(errors, key=lambda e: variants.index(e[0])))
+        raise RuntimeError(f"training failed ({failed})") from errors[0][1]
+    return {v: out[v] for v in variants}
 
 
 def evaluate_agent(cfg: DemoConfig, agent: str, world: Any, output: Path,
@@ -489,11 +602,11 @@ def run_demo(cfg: DemoConfig, retrain: bool = False, log: Log = _stderr_log) -> 
 
     variants = [v for v in MODEL_VARIANTS if v == "tagavlm" or cfg.eval.no_star_ablation]
     checkpoints: dict[str, Path] = {}
-    for variant in variants:
-        name, t0 = phase(f"train_{variant}", f"train: {variant}, {cfg.train.max_steps} steps of "
-                                             f"{cfg.train.effective_batch_size} samples")
-        checkpoints[variant], cached[name] = ensure_trained(cfg, variant, world, sap_folder, tokenizer, cache, retrain)
-        timings[name] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for variant, (final, was_cached, seconds) in train_variants(cfg, variants, world, sap_folder, tokenizer, cache,
+                                                                retrain, log).items():
+        checkpoints[variant], cached[f"train_{variant}"], timings[f"train_{variant}"] = final, was_cached, seconds
+    timings["train"] = time.perf_counter() - t0
 
     metrics: dict[str, dict[str, Any]] = {}
     for agent in [*variants, *cfg.eval.baselines]:
@@ -517,5 +630,6 @@ def run_demo(cfg: DemoConfig, retrain: bool = False, log: Log = _stderr_log) -> 
 
 __all__ = [
     "DEFAULT_DEMO_CONFIG", "DemoConfig", "DemoEvalSection", "DemoModelSection", "DemoResult", "DemoTrainSection",
-    "ensure_trained", "load_demo_config", "pick_episodes", "run_demo", "train_config",
+    "ensure_trained", "load_demo_config", "pick_episodes", "run_demo", "train_config", "train_run_dir",
+    "train_variants", "usable_cores",
 ]

@@ -15,6 +15,7 @@ from harness_adapters.demo import (
     pick_episodes,
     run_demo,
     train_key,
+    train_variants,
 )
 from tagavlm_plugin.config_utils import ConfigError, to_dict
 
@@ -36,6 +37,11 @@ REDUCED = [
 
 class _World:
     fingerprint = "abc"
+
+    def image_store_config(self, cache_size: int = 0):
+        from tagavlm_plugin.image_stores import ImageStoreConfig
+
+        return ImageStoreConfig(kind="views", path=Path("no-images"), cache_size=cache_size)
 
 
 def test_shipped_preset_equals_the_code_defaults():
@@ -76,8 +82,9 @@ def test_train_cache_key_follows_what_changes_the_weights():
     assert key != train_key(base, "tagavlm_no_star", _World(), tok)
     assert key != train_key(load_demo_config(None, ["train.lr=0.5"]), "tagavlm", _World(), tok)
     assert key != train_key(base, "tagavlm", _World(), Path("tok/other"))
-    # evaluation and output settings do not retrain
+    # evaluation and output settings, and where the training runs, do not retrain
     assert key == train_key(load_demo_config(None, ["eval.max_episodes=3", "output_dir=/x"]), "tagavlm", _World(), tok)
+    assert key == train_key(load_demo_config(None, ["train.parallel=false"]), "tagavlm", _World(), tok)
 
 
 def test_pick_episodes_mixes_successes_failures_and_backtracking(tmp_path):
@@ -129,3 +136,31 @@ def test_reduced_demo_end_to_end_then_from_cache(tmp_path):
     for agent in agents:  # evaluation is deterministic, so the cached models score the same
         assert second.metrics[agent]["sr"] == first.metrics[agent]["sr"]
         assert second.metrics[agent]["nDTW"] == pytest.approx(first.metrics[agent]["nDTW"])
+
+
+def test_variants_train_one_after_the_other_when_parallel_is_off(tmp_path):
+    cfg = load_demo_config(None, [*REDUCED, "train.parallel=false", "eval.plot_episodes=0"],
+                           cache_dir=tmp_path / "cache", output_dir=tmp_path / "out")
+    messages: list[str] = []
+    result = run_demo(cfg, log=messages.append)
+    assert not any("at the same time" in m for m in messages)
+    assert [m for m in messages if m.startswith("train: ")] == [
+        f"train: {v}, 2 steps of 4 samples" for v in MODEL_VARIANTS]
+    for variant in MODEL_VARIANTS:
+        assert (result.checkpoints[variant] / "config.json").is_file()
+        assert result.timings[f"train_{variant}"] > 0
+
+
+def test_a_variant_that_fails_in_its_process_is_named_after_the_others_finish(tmp_path, monkeypatch):
+    import harness_adapters.demo as demo
+
+    monkeypatch.setattr(demo, "usable_cores", lambda: 2)
+    cfg = load_demo_config(None, REDUCED, cache_dir=tmp_path / "cache")
+    messages: list[str] = []
+    # no tokenizer folder: both children fail in setup, each reported with its variant
+    with pytest.raises(RuntimeError, match=r"training failed \(tagavlm: model.tokenizer: folder not found: .*; "
+                                           r"tagavlm_no_star: model.tokenizer: folder not found"):
+        train_variants(cfg, list(MODEL_VARIANTS), _World(), tmp_path / "sap", tmp_path / "tok", tmp_path / "cache",
+                       log=messages.append, poll_s=0.5)
+    assert any("at the same time (2 processes x 1 thread)" in m for m in messages)
+    assert sum("failed" in m for m in messages) == 2
