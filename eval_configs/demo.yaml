@@ -30,7 +30,7 @@ train:
   per_device_batch_size: 16
   seed: 0
   num_workers: 1
-  parallel: true            # both variants at once, one process each (~1.7x faster on 2 cores)
+  parallel: true            # both variants at once, one process each (1.18x the steps/s on 2 cores)
 eval:
   baselines: [random, stop, shortest]
   no_star_ablation: true

@@ -114,8 +114,9 @@ class DemoTrainSection:
     """Background threads that collate the next step while the model trains."""
     parallel: bool = True
     """Train the model variants at the same time, one process each with an equal share of the cores
-    (on 2 cores: ~1.7x the steps per second of training them one after the other, since the tiny
-    model keeps one core busy far better than two). Off, or with one core, they train in turn."""
+    (on 2 cores 1.18x the steps per second of training them in turn with both cores each,
+    ``benchmarks/demo_training.py``: the tiny model uses one core better than two). Off, or with
+    one core, they train in turn."""
 
     def __post_init__(self) -> None:
         if self.max_steps < 1:
