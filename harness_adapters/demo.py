@@ -8,8 +8,9 @@ On a machine with no Matterport data and no GPU it shows the whole system workin
 3. **tokenizer**: a small byte-level BPE trained on the world's instructions and prompts
    (:func:`tagavlm_plugin.tokenization.train_tiny_tokenizer`);
 4. **train**: the tiny TagaVLM and its no-STAR ablation, each trained the same way through the SAP
-   recipe (:class:`tagavlm_plugin.training.recipe.SapRecipe`, called in-process), with the vision
-   tower trainable since nothing is pretrained;
+   recipe (:class:`tagavlm_plugin.training.recipe.SapRecipe`, called from Python, not a CLI), with
+   the vision tower trainable since nothing is pretrained; with ``train.parallel`` both train at
+   the same time, one process each (:func:`train_variants`);
 5. **eval**: both models and the ``random`` / ``stop`` / ``shortest`` baselines on synthetic
    ``val_unseen`` through the built-in harness (:func:`harness_adapters.builtin.evaluate.run_evaluation`);
 6. **report**: one table (printed), ``metrics.json``, ``table.md``, a bar chart, top-down maps of a
