@@ -441,16 +441,16 @@ def train_variants(cfg: DemoConfig, variants: list[str], world: Any, sap_folder:
     ``poll_s`` seconds from the runs' metrics logs. A variant that fails does not stop the others:
     they finish and are cached, then a RuntimeError names every failed variant and its error.
     """
+    from tagavlm_plugin.training.recipe import FINAL_DIRNAME
+
     log = log or _stderr_log
     out: dict[str, tuple[Path, bool, float]] = {}
+    run_dirs = {v: train_run_dir(cfg, v, world, tokenizer, cache) for v in variants}
     todo = []
     for variant in variants:
-        run_dir = train_run_dir(cfg, variant, world, tokenizer, cache)
-        if _is_done(run_dir) and not retrain:
-            from tagavlm_plugin.training.recipe import FINAL_DIRNAME
-
-            out[variant] = (run_dir / FINAL_DIRNAME, True, 0.0)
-            log(f"train: {variant} cached ({run_dir})")
+        if _is_done(run_dirs[variant]) and not retrain:
+            out[variant] = (run_dirs[variant] / FINAL_DIRNAME, True, 0.0)
+            log(f"train: {variant} cached ({run_dirs[variant]})")
         else:
             todo.append(variant)
     cores = usable_cores()
@@ -468,7 +468,6 @@ def train_variants(cfg: DemoConfig, variants: list[str], world: Any, sap_folder:
     threads = max(1, cores // len(todo))
     log(f"train: {', '.join(todo)} at the same time ({len(todo)} processes x {threads} thread"
         f"{'s' if threads > 1 else ''}), {cfg.train.max_steps} steps of {cfg.train.effective_batch_size} samples each")
-    run_dirs = {v: train_run_dir(cfg, v, world, tokenizer, cache) for v in todo}
     errors: list[tuple[str, BaseException]] = []
     with ProcessPoolExecutor(max_workers=len(todo), mp_context=multiprocessing.get_context("spawn")) as pool:
         futures = {pool.submit(_train_worker, cfg, v, world, sap_folder, tokenizer, cache, retrain, threads): v
