@@ -102,7 +102,8 @@ def add_decisions_command(subparsers: argparse._SubParsersAction) -> argparse.Ar
     """Register ``tagavlm decisions``; the parser's ``func`` runs it and returns the exit code."""
     parser = subparsers.add_parser(
         "decisions",
-        help="teacher-forced decision accuracy of a checkpoint (with images, blanked images, zero distances)",
+        help="teacher-forced decision accuracy of a checkpoint (with images, blanked images, zero distances, "
+             "no instruction)",
         description="Score every valid answer of SAP samples of a split with the checkpoint (what the agent's "
                     "constrained decoding compares) and report how often the best one is the label, per "
                     "decision kind and input mode. Much less noisy than a closed-loop success rate.",
@@ -114,8 +115,9 @@ def add_decisions_command(subparsers: argparse._SubParsersAction) -> argparse.Ar
     parser.add_argument("--samples", type=int, default=300, help="decisions to score (default: 300)")
     parser.add_argument("--max-instructions", type=int, default=150,
                         help="instructions of the split cut into SAP samples first (default: 150)")
-    parser.add_argument("--modes", default=",".join(("images", "blank", "no_distances")),
-                        help="comma-separated subset of images,blank,no_distances")
+    parser.add_argument("--modes", default="images,blank,no_distances",
+                        help="comma-separated subset of images,blank,no_distances,no_instruction "
+                             "(default: images,blank,no_distances)")
     parser.add_argument("--image-store-kind", default=None, help="image store kind (not needed for a synthetic world)")
     parser.add_argument("--image-store-path", type=Path, default=None, help="image store path")
     parser.add_argument("--views-path", type=Path, default=None, help="discrete views of a skybox store")

@@ -8,8 +8,10 @@ score of an answer is the summed log-probability of its tokens after the prompt,
 agent's constrained decoding compares, so an answer the agent would pick is the answer counted here.
 
 Each decision is counted once per *mode*: ``images`` (as trained), ``blank`` (every node image
-replaced by black pixels: how much of the accuracy the images carry) and ``no_distances`` (all node
-distances zero: how much STAR-Att's input carries). Decisions are split into ``stop`` (the label is
+replaced by black pixels: how much of the accuracy the images carry), ``no_distances`` (all node
+distances zero: how much STAR-Att's input carries) and ``no_instruction`` (the prompt rebuilt with an
+empty instruction, ``<nav></nav>``: how much the instruction carries; the map, node order and answers
+are unchanged). Decisions are split into ``stop`` (the label is
 stop) and ``move``; on a synthetic world (``world.json`` with floor plans) moves are split further
 into ``move_cross_room`` and ``move_within_room``. ``chance`` is the mean of 1 / (valid answers).
 
@@ -25,8 +27,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
-MODES = ("images", "blank", "no_distances")
-"""What the model sees: as trained, all images black, all node distances zero."""
+MODES = ("images", "blank", "no_distances", "no_instruction")
+"""What the model sees: as trained, all images black, all node distances zero, an empty instruction."""
+DEFAULT_MODES = ("images", "blank", "no_distances")
+"""The modes of ``tagavlm decisions`` unless ``--modes`` names others."""
 KINDS = ("stop", "move", "move_cross_room", "move_within_room")
 
 
@@ -108,8 +112,19 @@ def _answer_log_probs(model: Any, batch: Any, blank: bool, no_distances: bool) -
     return (picked * mask).sum(-1).tolist()
 
 
+def _without_instruction(example: Any) -> Any:
+    """``example`` with its prompt rebuilt from the same map and an empty instruction."""
+    from tagavlm_plugin.prompt import build_prompt
+    from tagavlm_plugin.topo_map import TopoMap
+
+    prompt = build_prompt("", TopoMap.from_dict(example.sample.graph), example.prompt.config)
+    if prompt.viewpoints != example.prompt.viewpoints:  # the answers must mean the same nodes
+        raise RuntimeError(f"sample {example.sample.instr_id}: the map without its instruction orders its nodes differently")
+    return dataclasses.replace(example, prompt=prompt)
+
+
 def probe_decisions(model: Any, tokenizer: Any, image_store: Any, sap_paths: Sequence[str | Path], split: str,
-                    prompt_config: Any = None, max_samples: int = 300, modes: Iterable[str] = MODES,
+                    prompt_config: Any = None, max_samples: int = 300, modes: Iterable[str] = DEFAULT_MODES,
                     rooms: dict[tuple[str, str], int] | None = None, seed: int = 0,
                     rows_per_forward: int = 32) -> DecisionReport:
     """Accuracy of ``model`` on up to ``max_samples`` SAP samples drawn (seeded) from ``sap_paths``."""
@@ -138,6 +153,7 @@ def probe_decisions(model: Any, tokenizer: Any, image_store: Any, sap_paths: Seq
             answers = [prompt.answer_text(t) for t in targets]
             label = answers.index(example.answer)
             variants = [dataclasses.replace(example, answer=a) for a in answers]
+            bare = _without_instruction(example) if "no_instruction" in modes else None
             kinds = ["stop"] if targets[label] is None else ["move"]
             if rooms is not None and targets[label] is not None:
                 here = rooms[(example.scan, example.sample.viewpoint)]
@@ -145,9 +161,14 @@ def probe_decisions(model: Any, tokenizer: Any, image_store: Any, sap_paths: Seq
                 kinds.append("move_cross_room" if here != there else "move_within_room")
             scores: dict[str, list[float]] = {mode: [] for mode in modes}
             for start in range(0, len(variants), rows_per_forward):
-                batch = collator(variants[start:start + rows_per_forward])  # images loaded once for all modes
+                rows = variants[start:start + rows_per_forward]
+                batch = collator(rows)  # images loaded once for the modes that keep the instruction
                 for mode in modes:
-                    scores[mode] += _answer_log_probs(model, batch, mode == "blank", mode == "no_distances")
+                    if mode == "no_instruction":
+                        bare_batch = collator([dataclasses.replace(bare, answer=row.answer) for row in rows])
+                        scores[mode] += _answer_log_probs(model, bare_batch, False, False)
+                    else:
+                        scores[mode] += _answer_log_probs(model, batch, mode == "blank", mode == "no_distances")
             for mode in modes:
                 best = max(range(len(answers)), key=lambda i: (scores[mode][i], -i))
                 for kind in kinds:
@@ -159,7 +180,7 @@ def probe_decisions(model: Any, tokenizer: Any, image_store: Any, sap_paths: Seq
 
 def probe_checkpoint(checkpoint: str | Path, data_dir: str | Path, split: str, image_store_config: Any,
                      prompt_config: Any = None, max_instructions: int | None = 150, max_samples: int = 300,
-                     modes: Iterable[str] = MODES, work_dir: str | Path | None = None, seed: int = 0) -> DecisionReport:
+                     modes: Iterable[str] = DEFAULT_MODES, work_dir: str | Path | None = None, seed: int = 0) -> DecisionReport:
     """Build SAP samples of ``split`` of ``data_dir`` (first ``max_instructions``) into ``work_dir``
     (default: a temporary folder) and probe ``checkpoint`` on them."""
     import tempfile
@@ -184,4 +205,4 @@ def probe_checkpoint(checkpoint: str | Path, data_dir: str | Path, split: str, i
             store.close()
 
 
-__all__ = ["KINDS", "MODES", "DecisionCounts", "DecisionReport", "probe_checkpoint", "probe_decisions", "room_lookup"]
+__all__ = ["DEFAULT_MODES", "KINDS", "MODES", "DecisionCounts", "DecisionReport", "probe_checkpoint", "probe_decisions", "room_lookup"]

@@ -46,7 +46,7 @@ def test_counts_add_up_and_are_deterministic(setup):
     report = _probe(setup)
     _, sap, _, _, _ = setup
     total = sum(1 for _ in (sap / "samples.jsonl").open())
-    assert list(report.counts) == list(decisions.MODES) and report.samples == total
+    assert list(report.counts) == list(decisions.DEFAULT_MODES) and report.samples == total
     for mode, kinds in report.counts.items():
         assert kinds["stop"].n + kinds["move"].n == total, mode
         assert kinds["move_cross_room"].n + kinds["move_within_room"].n == kinds["move"].n
@@ -89,6 +89,32 @@ def test_blank_mode_changes_the_inputs_the_model_sees(setup):
         assert seen and all(total > 0.0 for total in seen)
     finally:
         del model.forward
+
+
+def test_no_instruction_mode_empties_only_the_instruction(setup, monkeypatch):
+    world, sap, model, tokenizer, store = setup
+    texts = {}
+    original = decisions._answer_log_probs
+
+    def spy(model_, batch, blank, no_distances):
+        rows = [tokenizer.decode(row[row >= 0].tolist()) for row in batch.input_ids]
+        texts.setdefault("calls", []).append((rows, batch.labels.clone()))
+        return original(model_, batch, blank, no_distances)
+
+    monkeypatch.setattr(decisions, "_answer_log_probs", spy)
+    report = decisions.probe_decisions(model, tokenizer, store, [sap], "train", PROMPT, max_samples=3,
+                                       modes=["images", "no_instruction"])
+    calls = texts["calls"]
+    assert len(calls) % 2 == 0 and calls
+    for (with_text, labels), (bare, bare_labels) in zip(calls[0::2], calls[1::2]):
+        assert all("<nav></nav>" not in row for row in with_text)
+        assert all("<nav></nav>" in row for row in bare)
+        # the same answers, and the same text after the instruction (map, nodes, order)
+        assert [row.split("</nav>", 1)[1] for row in with_text] == [row.split("</nav>", 1)[1] for row in bare]
+        assert torch.equal(labels[labels >= 0], bare_labels[bare_labels >= 0])
+    for kind in ("stop", "move"):
+        assert report.counts["images"][kind].n == report.counts["no_instruction"][kind].n
+    assert "| decision | n | images | no_instruction | chance |" in report.markdown()
 
 
 def test_bad_arguments_are_named(setup):
