@@ -132,7 +132,7 @@ def add_decisions_command(subparsers: argparse._SubParsersAction) -> argparse.Ar
 
 
 def run_decisions_command(args: argparse.Namespace) -> int:
-    from harness_adapters.decisions import probe_checkpoint
+    from harness_adapters.decisions import MODES, probe_checkpoint
     from harness_adapters.demo import load_demo_config
     from tagavlm_plugin.image_stores import ImageStoreConfig
 
@@ -143,6 +143,11 @@ def run_decisions_command(args: argparse.Namespace) -> int:
         print(f"tagavlm decisions: no checkpoint (config.json) in {args.checkpoint}", file=sys.stderr)
         return 2
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+    unknown = [m for m in modes if m not in MODES]
+    if unknown or not modes:
+        print(f"tagavlm decisions: --modes {args.modes!r}: {', '.join(unknown) or 'empty'} not in {', '.join(MODES)}",
+              file=sys.stderr)
+        return 2
     cfg = load_demo_config(args.config, args.overrides)
     if args.image_store_kind is not None:
         store = ImageStoreConfig(kind=args.image_store_kind, path=args.image_store_path, views_path=args.views_path,

@@ -141,4 +141,6 @@ def test_cli_writes_the_report(setup, tmp_path, capsys):
     assert set(saved["accuracy"]) == {"images"}
     assert "| decision |" in capsys.readouterr().out
     assert main(["decisions", "--checkpoint", str(tmp_path / "missing"), "--data-dir", str(world.root)]) == 2
+    assert main(["decisions", "--checkpoint", str(checkpoint), "--data-dir", str(world.root), "--modes", "eyes"]) == 2
+    assert "eyes not in images, blank, no_distances, no_instruction" in capsys.readouterr().err
     assert main(["decisions", "--checkpoint", str(checkpoint), "--data-dir", str(tmp_path)]) == 2
