@@ -112,17 +112,6 @@ def _answer_log_probs(model: Any, batch: Any, blank: bool, no_distances: bool) -
     return (picked * mask).sum(-1).tolist()
 
 
-def _without_instruction(example: Any) -> Any:
-    """``example`` with its prompt rebuilt from the same map and an empty instruction."""
-    from tagavlm_plugin.prompt import build_prompt
-    from tagavlm_plugin.topo_map import TopoMap
-
-    prompt = build_prompt("", TopoMap.from_dict(example.sample.graph), example.prompt.config)
-    if prompt.viewpoints != example.prompt.viewpoints:  # the answers must mean the same nodes
-        raise RuntimeError(f"sample {example.sample.instr_id}: the map without its instruction orders its nodes differently")
-    return dataclasses.replace(example, prompt=prompt)
-
-
 def probe_decisions(model: Any, tokenizer: Any, image_store: Any, sap_paths: Sequence[str | Path], split: str,
                     prompt_config: Any = None, max_samples: int = 300, modes: Iterable[str] = DEFAULT_MODES,
                     rooms: dict[tuple[str, str], int] | None = None, seed: int = 0,
@@ -153,7 +142,7 @@ def probe_decisions(model: Any, tokenizer: Any, image_store: Any, sap_paths: Seq
             answers = [prompt.answer_text(t) for t in targets]
             label = answers.index(example.answer)
             variants = [dataclasses.replace(example, answer=a) for a in answers]
-            bare = _without_instruction(example) if "no_instruction" in modes else None
+            bare = dataset.render(example.sample, instruction="") if "no_instruction" in modes else None
             kinds = ["stop"] if targets[label] is None else ["move"]
             if rooms is not None and targets[label] is not None:
                 here = rooms[(example.scan, example.sample.viewpoint)]
@@ -162,7 +151,8 @@ def probe_decisions(model: Any, tokenizer: Any, image_store: Any, sap_paths: Seq
             scores: dict[str, list[float]] = {mode: [] for mode in modes}
             for start in range(0, len(variants), rows_per_forward):
                 rows = variants[start:start + rows_per_forward]
-                batch = collator(rows)  # images loaded once for the modes that keep the instruction
+                # images loaded once for the modes that keep the instruction
+                batch = collator(rows) if any(mode != "no_instruction" for mode in modes) else None
                 for mode in modes:
                     if mode == "no_instruction":
                         bare_batch = collator([dataclasses.replace(bare, answer=row.answer) for row in rows])

@@ -82,9 +82,14 @@ class SapDataset(torch.utils.data.Dataset):
         return SapSample.from_json(raw.decode("utf-8"), f"{self.files[file_id]} (sample {index})")
 
     def __getitem__(self, index: int) -> SapExample:
-        sample = self.sample(index)
+        return self.render(self.sample(index))
+
+    def render(self, sample: SapSample, instruction: str | None = None) -> SapExample:
+        """``sample`` as prompt and answer with this dataset's prompt config; ``instruction``, when
+        given, replaces the sample's own (the map, node order and answer stay the same)."""
         topo = TopoMap.from_dict(sample.graph)
-        prompt = build_prompt(sample.instruction, topo, self.prompt_config)
+        text = sample.instruction if instruction is None else instruction
+        prompt = build_prompt(text, topo, self.prompt_config)
         if prompt.viewpoints != sample.node_order:
             raise ValueError(
                 f"sample {sample.instr_id} step {sample.step}: the rebuilt map orders its nodes differently "

@@ -93,18 +93,17 @@ def test_blank_mode_changes_the_inputs_the_model_sees(setup):
 
 def test_no_instruction_mode_empties_only_the_instruction(setup, monkeypatch):
     world, sap, model, tokenizer, store = setup
-    texts = {}
+    calls = []
     original = decisions._answer_log_probs
 
     def spy(model_, batch, blank, no_distances):
         rows = [tokenizer.decode(row[row >= 0].tolist()) for row in batch.input_ids]
-        texts.setdefault("calls", []).append((rows, batch.labels.clone()))
+        calls.append((rows, batch.labels.clone()))
         return original(model_, batch, blank, no_distances)
 
     monkeypatch.setattr(decisions, "_answer_log_probs", spy)
     report = decisions.probe_decisions(model, tokenizer, store, [sap], "train", PROMPT, max_samples=3,
                                        modes=["images", "no_instruction"])
-    calls = texts["calls"]
     assert len(calls) % 2 == 0 and calls
     for (with_text, labels), (bare, bare_labels) in zip(calls[0::2], calls[1::2]):
         assert all("<nav></nav>" not in row for row in with_text)
