@@ -4,9 +4,11 @@ A success rate says how many episodes ended within 3 m of the goal, not why the 
 This reads a built-in-harness results file next to the ground truth and counts, over all episodes,
 how far the agent followed the ground-truth path (the first move, the leading moves that match)
 and how it stopped (before moving, with fewer moves than the ground truth); over the failures, how
-many passed within the success radius (oracle success) and, on a synthetic world whose floor plans
-say which room each viewpoint is in, how many entered or ended in the goal's room. Comparing two
-results files (an agent and the ``random`` baseline) shows whether a model navigates or is lucky.
+many passed within the success radius (oracle success). On a synthetic world, whose floor plans say
+which room each viewpoint is in, it also counts the episodes that entered the goal's room, how many
+of those stopped in it (reaching the room and recognising it are different skills), and the failures
+that entered or ended in it. Comparing two results files (an agent and the ``random`` baseline)
+shows whether a model navigates or is lucky.
 
     tagavlm outcomes --results runs/demo/runs/tagavlm/results.jsonl --data-dir .cache/demo/world/FINGERPRINT
 
@@ -26,11 +28,16 @@ ROWS: tuple[tuple[str, str, str], ...] = (
     ("stopped_without_moving", "stopped without moving", "episodes"),
     ("stopped_short", "stopped after fewer moves than the ground truth", "episodes"),
     ("backtracked", "backtracked at least once", "episodes"),
+    ("entered_goal_room", "entered the goal's room", "episodes"),
+    ("stopped_in_entered_goal_room", "stopped in the goal's room", "entered_goal_room"),
     ("failed_oracle_success", "failures that passed within the success radius", "failures"),
     ("failed_entered_goal_room", "failures that entered the goal's room", "failures"),
     ("failed_ended_in_goal_room", "failures that stopped in the goal's room", "failures"),
 )
 """The rows of :func:`markdown`: counted field, label, what it is a share of."""
+
+DENOMINATOR_LABELS = {"gt_moves": "gt moves", "entered_goal_room": "episodes that entered it"}
+"""How :func:`markdown` names a denominator (others: the field name)."""
 
 
 @dataclass
@@ -48,8 +55,12 @@ class OutcomeReport:
     stopped_short: int = 0
     backtracked: int = 0
     failed_oracle_success: int = 0
+    entered_goal_room: int | None = None
+    """Episodes whose trajectory reached a viewpoint of the goal's room; None when the data has no
+    floor plans (real R2R), like every room count."""
+    stopped_in_entered_goal_room: int | None = None
+    """Of ``entered_goal_room``, the episodes that ended in the goal's room."""
     failed_entered_goal_room: int | None = None
-    """None when the data has no floor plans (real R2R)."""
     failed_ended_in_goal_room: int | None = None
 
     def rate(self, name: str) -> float | None:
@@ -79,7 +90,8 @@ def markdown(reports: Sequence[tuple[str, OutcomeReport]]) -> str:
         for _, rep in reports:
             value, rate = getattr(rep, field_name), rep.rate(field_name)
             cells.append("-" if value is None else f"{rate:.1f} ({value})" if rate is not None else f"- ({value})")
-        lines.append(f"| {label} | {denominator.replace('_', ' ')} | " + " | ".join(cells) + " |")
+        of = DENOMINATOR_LABELS.get(denominator, denominator.replace("_", " "))
+        lines.append(f"| {label} | {of} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -108,6 +120,7 @@ def episode_outcomes(results_path: str | Path, data_dir: str | Path, split: str 
     rooms = room_lookup(data_dir)
     report = OutcomeReport(results=str(results_path))
     if rooms is not None:
+        report.entered_goal_room = report.stopped_in_entered_goal_room = 0
         report.failed_entered_goal_room = report.failed_ended_in_goal_room = 0
     for episode in maps:
         if "SR" not in episode.metrics:
@@ -123,10 +136,7 @@ def episode_outcomes(results_path: str | Path, data_dir: str | Path, split: str 
         report.stopped_without_moving += int(len(agent) == 1)
         report.stopped_short += int(len(agent) < len(gt))
         report.backtracked += int(any(hop.backtrack for hop in agent_hops(episode.agent_path)))
-        if success:
-            continue
-        report.failures += 1
-        report.failed_oracle_success += int(episode.metrics.get("OSR", 0.0) > 0)
+        entered = ended = False
         if rooms is not None:
             try:
                 goal_room = rooms[(episode.scan, gt[-1])]
@@ -134,9 +144,17 @@ def episode_outcomes(results_path: str | Path, data_dir: str | Path, split: str 
             except KeyError as exc:
                 raise KeyError(f"episode {episode.instr_id}: viewpoint {exc.args[0][1]} of {episode.scan} "
                                f"is not in {Path(data_dir) / 'world.json'}") from None
-            report.failed_entered_goal_room += int(goal_room in visited)
-            report.failed_ended_in_goal_room += int(visited[-1] == goal_room)
+            entered, ended = goal_room in visited, visited[-1] == goal_room
+            report.entered_goal_room += int(entered)
+            report.stopped_in_entered_goal_room += int(ended)  # ending there implies having entered
+        if success:
+            continue
+        report.failures += 1
+        report.failed_oracle_success += int(episode.metrics.get("OSR", 0.0) > 0)
+        if rooms is not None:
+            report.failed_entered_goal_room += int(entered)
+            report.failed_ended_in_goal_room += int(ended)
     return report
 
 
-__all__ = ["OutcomeReport", "episode_outcomes", "markdown", "ROWS"]
+__all__ = ["DENOMINATOR_LABELS", "OutcomeReport", "episode_outcomes", "markdown", "ROWS"]

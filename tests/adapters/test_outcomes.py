@@ -66,11 +66,18 @@ def test_counts_follow_the_trajectories(world, tmp_path):
     entered = [rooms[(scan, gt[1])] == goal_room, rooms[(scan, wrong)] == goal_room]
     assert report.failed_entered_goal_room == sum(entered)
     assert report.failed_ended_in_goal_room == int(entered[1])  # the others end at the start
+    # over all episodes: the ground-truth walk enters the goal's room and ends there too
+    assert report.entered_goal_room == 1 + sum(entered)
+    assert report.stopped_in_entered_goal_room == 1 + int(entered[1])
+    assert report.rate("stopped_in_entered_goal_room") == pytest.approx(
+        100.0 * (1 + int(entered[1])) / (1 + sum(entered)))
     assert report.rate("success") == pytest.approx(25.0)
     assert report.rate("failed_oracle_success") == pytest.approx(100.0 / 3)
     table = markdown([("agent", report)])
     assert table.splitlines()[0] == "| outcome | of | agent |"
     assert "| success | episodes | 25.0 (1) |" in table
+    assert f"| stopped in the goal's room | episodes that entered it | " \
+           f"{report.rate('stopped_in_entered_goal_room'):.1f} ({report.stopped_in_entered_goal_room}) |" in table
     assert len(table.splitlines()) == 2 + len(ROWS)
     assert json.loads(json.dumps(report.to_json()))["counts"]["backtracked"] == 1
 
@@ -82,6 +89,7 @@ def test_real_data_has_no_room_rows(world, tmp_path):
     shutil.copytree(root / "r2r", plain / "r2r")  # no world.json: like real R2R
     report = episode_outcomes(_write(tmp_path / "r.jsonl", [_record(item, [[item["path"][0]]], False)]), plain)
     assert report.failed_entered_goal_room is None and report.rate("failed_entered_goal_room") is None
+    assert report.entered_goal_room is None and report.rate("stopped_in_entered_goal_room") is None
     table = markdown([("a", report)])
     assert "goal's room" not in table and "| stopped without moving | episodes | 100.0 (1) |" in table
 
