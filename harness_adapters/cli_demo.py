@@ -15,6 +15,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from harness_adapters.decisions import DEFAULT_MODES, MODES
+
 
 def add_plot_command(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register ``tagavlm plot``; the parser's ``func`` runs it and returns the exit code."""
@@ -115,9 +117,8 @@ def add_decisions_command(subparsers: argparse._SubParsersAction) -> argparse.Ar
     parser.add_argument("--samples", type=int, default=300, help="decisions to score (default: 300)")
     parser.add_argument("--max-instructions", type=int, default=150,
                         help="instructions of the split cut into SAP samples first (default: 150)")
-    parser.add_argument("--modes", default="images,blank,no_distances",
-                        help="comma-separated subset of images,blank,no_distances,no_instruction "
-                             "(default: images,blank,no_distances)")
+    parser.add_argument("--modes", default=",".join(DEFAULT_MODES),
+                        help=f"comma-separated subset of {','.join(MODES)} (default: {','.join(DEFAULT_MODES)})")
     parser.add_argument("--image-store-kind", default=None, help="image store kind (not needed for a synthetic world)")
     parser.add_argument("--image-store-path", type=Path, default=None, help="image store path")
     parser.add_argument("--views-path", type=Path, default=None, help="discrete views of a skybox store")
@@ -132,7 +133,7 @@ def add_decisions_command(subparsers: argparse._SubParsersAction) -> argparse.Ar
 
 
 def run_decisions_command(args: argparse.Namespace) -> int:
-    from harness_adapters.decisions import MODES, probe_checkpoint
+    from harness_adapters.decisions import check_modes, probe_checkpoint
     from harness_adapters.demo import load_demo_config
     from tagavlm_plugin.image_stores import ImageStoreConfig
 
@@ -142,11 +143,10 @@ def run_decisions_command(args: argparse.Namespace) -> int:
     if not (args.checkpoint / "config.json").is_file():
         print(f"tagavlm decisions: no checkpoint (config.json) in {args.checkpoint}", file=sys.stderr)
         return 2
-    modes = [m.strip() for m in args.modes.split(",") if m.strip()]
-    unknown = [m for m in modes if m not in MODES]
-    if unknown or not modes:
-        print(f"tagavlm decisions: --modes {args.modes!r}: {', '.join(unknown) or 'empty'} not in {', '.join(MODES)}",
-              file=sys.stderr)
+    try:
+        modes = check_modes(m.strip() for m in args.modes.split(",") if m.strip())
+    except ValueError as exc:
+        print(f"tagavlm decisions: --{exc}", file=sys.stderr)
         return 2
     cfg = load_demo_config(args.config, args.overrides)
     if args.image_store_kind is not None:

@@ -112,6 +112,16 @@ def _answer_log_probs(model: Any, batch: Any, blank: bool, no_distances: bool) -
     return (picked * mask).sum(-1).tolist()
 
 
+def check_modes(modes: Iterable[str]) -> list[str]:
+    """``modes`` as a list; ValueError naming the unknown entries when it is empty or not a subset of
+    :data:`MODES` (the CLI calls it before loading a checkpoint)."""
+    modes = list(modes)
+    unknown = [m for m in modes if m not in MODES]
+    if unknown or not modes:
+        raise ValueError(f"modes: {', '.join(unknown) or 'empty'} not in {', '.join(MODES)}")
+    return modes
+
+
 def probe_decisions(model: Any, tokenizer: Any, image_store: Any, sap_paths: Sequence[str | Path], split: str,
                     prompt_config: Any = None, max_samples: int = 300, modes: Iterable[str] = DEFAULT_MODES,
                     rooms: dict[tuple[str, str], int] | None = None, seed: int = 0,
@@ -120,10 +130,7 @@ def probe_decisions(model: Any, tokenizer: Any, image_store: Any, sap_paths: Seq
     from tagavlm_plugin.training.collator import SapCollator
     from tagavlm_plugin.training.dataset import SapDataset
 
-    modes = list(modes)
-    unknown = [m for m in modes if m not in MODES]
-    if unknown or not modes:
-        raise ValueError(f"modes: {unknown or modes!r} not a non-empty subset of {list(MODES)}")
+    modes = check_modes(modes)
     if max_samples < 1:
         raise ValueError(f"max_samples must be >= 1, got {max_samples}")
     model.eval()
@@ -195,4 +202,4 @@ def probe_checkpoint(checkpoint: str | Path, data_dir: str | Path, split: str, i
             store.close()
 
 
-__all__ = ["DEFAULT_MODES", "KINDS", "MODES", "DecisionCounts", "DecisionReport", "probe_checkpoint", "probe_decisions", "room_lookup"]
+__all__ = ["DEFAULT_MODES", "KINDS", "MODES", "DecisionCounts", "check_modes", "DecisionReport", "probe_checkpoint", "probe_decisions", "room_lookup"]
