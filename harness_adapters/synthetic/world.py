@@ -12,7 +12,7 @@
 so the built-in harness, the image stores, SAP training and the agent all run on it unchanged.
 ``train`` and ``val_seen`` use the same houses with disjoint paths, ``val_unseen`` new houses.
 Every path is the unique shortest path between its ends (so the ``shortest`` agent reproduces it)
-and has ``WorldConfig.path_nodes`` nodes, like R2R's 4–7. The whole world is a pure function of
+and has ``WorldConfig.path_nodes`` nodes (4–7; R2R's have 5–7). The whole world is a pure function of
 ``WorldConfig`` (one seed): the same config writes byte-identical files.
 
     python -m harness_adapters.synthetic /tmp/world --houses 12
@@ -89,7 +89,9 @@ class WorldConfig:
     excluded_viewpoints_per_house: int = 1
     """Viewpoints with ``included = false`` (not navigable, like some Matterport sweeps)."""
     path_nodes: tuple[int, int] = (4, 7)
-    """Inclusive range of viewpoints per path (R2R: 4–7)."""
+    """Inclusive range of viewpoints per path. R2R's paths have 5–7 (4–6 edges: 99% of ``R2R_train`` and
+    ``R2R_val_unseen``); the default also draws 4-node paths (30% of the demo's). The demo's README
+    has the numbers of a 5–7 world."""
     render: RenderConfig = field(default_factory=RenderConfig)
     """Image sizes and camera optics."""
     image_ext: str = "png"
