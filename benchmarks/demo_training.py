@@ -1,6 +1,6 @@
 """Demo training throughput, side by side: the two model variants trained one after the other (each
 with every core) vs. at the same time (one process each, ``cores // 2`` threads), the two modes
-of ``harness_adapters.demo.train_variants`` (``train.parallel``). Prints numbers, asserts nothing.
+of ``harness_adapters.demo.pipeline.train_variants`` (``train.parallel``). Prints numbers, asserts nothing.
 
     .venv/bin/python benchmarks/demo_training.py [--steps 60] [--houses 6] [--repeats 1]
 
@@ -22,7 +22,7 @@ sys.path.insert(0, str(REPO_ROOT))
 
 import torch  # noqa: E402
 
-from harness_adapters.demo import (  # noqa: E402
+from harness_adapters.demo.pipeline import (  # noqa: E402
     MODEL_VARIANTS,
     ensure_sap_samples,
     ensure_tokenizer,

@@ -5,7 +5,7 @@
 # synthetic val_unseen (new houses) next to the random / stop / shortest baselines.
 # Sized for about 10 minutes on 2 CPU cores; everything is cached under $TAGAVLM_CACHE or
 # .cache/demo (keyed on the config hash), so a second run only evaluates.
-# The values equal the defaults of harness_adapters.demo.DemoConfig (a test checks it).
+# The values equal the defaults of harness_adapters.demo.pipeline.DemoConfig (a test checks it).
 world:
   seed: 0
   seen_houses: 40

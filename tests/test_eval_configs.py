@@ -74,7 +74,7 @@ def test_config_loads_against_the_code(path: Path):
     elif argv[1] == "train":
         load_config(TrainConfig, path, _overrides(argv))
     else:
-        from harness_adapters.demo import DemoConfig
+        from harness_adapters.demo.pipeline import DemoConfig
 
         load_config(DemoConfig, path, _overrides(argv))
     for command in _quoted_train_commands(path):
@@ -89,7 +89,7 @@ def _check_eval_config(path: Path, overrides: list[str]) -> None:
     assert cfg.agent in available_agents(), f"{path.name}: agent {cfg.agent!r} is not registered"
     if cfg.agent == "tagavlm":
         # validates agent_options field by field without loading weights
-        from harness_adapters.builtin_tagavlm import agent_config_from_eval_config
+        from harness_adapters.builtin.tagavlm_factory import agent_config_from_eval_config
 
         agent_cfg = agent_config_from_eval_config(cfg)
         assert agent_cfg.checkpoint is not None, f"{path.name}: agent_options.checkpoint is required"
@@ -100,7 +100,7 @@ def _check_eval_config(path: Path, overrides: list[str]) -> None:
 
 def test_a_bad_agent_option_is_named(tmp_path):
     from harness_adapters.builtin.evaluate import EvalConfig
-    from harness_adapters.builtin_tagavlm import agent_config_from_eval_config
+    from harness_adapters.builtin.tagavlm_factory import agent_config_from_eval_config
     from tagavlm_plugin.config_utils import ConfigError
 
     text = (CONFIG_DIR / "r2r_val_unseen_tagavlm_0.5b.yaml").read_text().replace("decode: constrained", "decode: beam")

@@ -90,4 +90,4 @@ def _stop(eval_config: Any, env: "R2RBatchEnv") -> NavAgent:
 register_agent("shortest", _shortest)
 register_agent("random", _random)
 register_agent("stop", _stop)
-register_agent("tagavlm", "harness_adapters.builtin_tagavlm:build_tagavlm_agent")
+register_agent("tagavlm", "harness_adapters.builtin.tagavlm_factory:build_tagavlm_agent")

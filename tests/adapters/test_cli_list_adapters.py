@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 from importlib import metadata
 
-from harness_adapters import cli_list_adapters as cli
+from harness_adapters.cli import list_adapters as cli
 
 GROUP = cli.ENTRY_POINT_GROUP
 
@@ -24,7 +24,7 @@ def test_lists_loaded_adapters_and_reports_broken_ones(monkeypatch, capsys):
         monkeypatch,
         metadata.EntryPoint("zeta", "harness_adapters.duet:ADAPTER", GROUP),
         metadata.EntryPoint("broken", "no_such_module_for_tagavlm:ADAPTER", GROUP),
-        metadata.EntryPoint("wrong_type", "harness_adapters.cli_list_adapters:AdapterListing", GROUP),
+        metadata.EntryPoint("wrong_type", "harness_adapters.cli.list_adapters:AdapterListing", GROUP),
     )
     listings = cli.discover_adapters()
     assert [item.name for item in listings] == ["broken", "duet", "wrong_type"]

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from harness_adapters import decisions
+from harness_adapters.analysis import decisions
 from harness_adapters.builtin.sap_builder import SapBuildConfig, build_sap, r2r_split_source
 from harness_adapters.cli import main
 from harness_adapters.synthetic import RenderConfig, WorldConfig, generate_world

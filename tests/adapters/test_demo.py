@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from harness_adapters.demo import (
+from harness_adapters.demo.pipeline import (
     DEFAULT_DEMO_CONFIG,
     MODEL_VARIANTS,
     DemoConfig,
@@ -152,7 +152,7 @@ def test_variants_train_one_after_the_other_when_parallel_is_off(tmp_path):
 
 
 def test_a_variant_that_fails_in_its_process_is_named_after_the_others_finish(tmp_path, monkeypatch):
-    import harness_adapters.demo as demo
+    import harness_adapters.demo.pipeline as demo
 
     monkeypatch.setattr(demo, "usable_cores", lambda: 2)
     cfg = load_demo_config(None, REDUCED, cache_dir=tmp_path / "cache")

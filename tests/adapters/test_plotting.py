@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from harness_adapters.plotting import (
+from harness_adapters.analysis.plotting import (
     COLOURS,
     DEFAULT_DPI,
     FIGURE_SIZE_IN,
@@ -21,7 +21,7 @@ from harness_adapters.plotting import (
     plot_metrics_bars,
     plot_results,
 )
-from harness_adapters.report import markdown_table, table_row, write_report
+from harness_adapters.analysis.report import markdown_table, table_row, write_report
 
 pytest.importorskip("matplotlib")
 

@@ -372,7 +372,7 @@ def test_registered_tagavlm_runs_whole_episodes_on_the_synthetic_world(synthetic
 
 
 def test_registered_factory_names_bad_agent_options():
-    from harness_adapters.builtin_tagavlm import agent_config_from_eval_config
+    from harness_adapters.builtin.tagavlm_factory import agent_config_from_eval_config
 
     with pytest.raises(ConfigError, match="agent_options.decode"):
         agent_config_from_eval_config(SimpleNamespace(agent_options={"decode": "beam"}, max_decisions=15, batch_size=2))

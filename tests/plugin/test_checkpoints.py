@@ -13,7 +13,7 @@ from safetensors.torch import save_file
 from transformers import LlavaOnevisionConfig, LlavaOnevisionForConditionalGeneration
 
 from harness_adapters.cli import SUBCOMMANDS
-from harness_adapters.cli_convert import add_convert_command
+from harness_adapters.cli.convert import add_convert_command
 from tagavlm_plugin.checkpoints import (
     CheckpointError,
     CheckpointFormat,
@@ -357,7 +357,7 @@ def run_convert_cli(argv: list[str]) -> int:
 
 
 def test_cli_convert(tmp_path, capsys):
-    assert "harness_adapters.cli_convert:add_convert_command" in SUBCOMMANDS
+    assert "harness_adapters.cli.convert:add_convert_command" in SUBCOMMANDS
     writer = build()
     source = write_llava_qwen(writer, tmp_path / "src", with_star=False)
     argv = ["convert", str(source), str(tmp_path / "out"), "--dtype", "bfloat16", "--vision-num-heads", "4"]

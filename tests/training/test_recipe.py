@@ -11,7 +11,7 @@ import torch
 
 from harness_adapters.builtin.env import R2RBatchEnv
 from harness_adapters.builtin.runner import run_episodes
-from harness_adapters.cli_train import make_validation_callback
+from harness_adapters.cli.train import make_validation_callback
 from sap_test_helpers import TEST_PROMPT, one_thread, read_metrics, train_config_dict
 from tagavlm_plugin.agent import TagaVLMAgent, TagaVLMAgentConfig
 from tagavlm_plugin.config_utils import ConfigError, from_dict, load_config

@@ -111,8 +111,8 @@ def episode_outcomes(results_path: str | Path, data_dir: str | Path, split: str 
     Ground truth and positions come from ``data_dir`` as for ``tagavlm plot``; room rows need a
     synthetic world (``world.json``), else they stay None.
     """
-    from harness_adapters.decisions import room_lookup
-    from harness_adapters.plotting import agent_hops, episode_maps_from_results, flatten_path
+    from harness_adapters.analysis.decisions import room_lookup
+    from harness_adapters.analysis.plotting import agent_hops, episode_maps_from_results, flatten_path
 
     maps = episode_maps_from_results(results_path, data_dir, split=split)
     if not maps:

@@ -156,9 +156,9 @@ def run_train_command(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m harness_adapters.cli_train {build-sap,train} ...``: the two commands without the
+    """``python -m harness_adapters.cli.train {build-sap,train} ...``: the two commands without the
     rest of the ``tagavlm`` CLI (what launchers such as ``torchrun`` can run directly)."""
-    parser = argparse.ArgumentParser(prog="python -m harness_adapters.cli_train")
+    parser = argparse.ArgumentParser(prog="python -m harness_adapters.cli.train")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     subparsers.required = True
     add_build_sap_command(subparsers)

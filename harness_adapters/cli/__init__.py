@@ -15,14 +15,14 @@ from tagavlm_plugin.config_utils import ConfigError
 
 SUBCOMMANDS = (
     "harness_adapters.builtin.evaluate:add_parser",  # eval
-    "harness_adapters.cli_list_adapters:add_list_adapters_command",  # list-adapters
-    "harness_adapters.cli_convert:add_convert_command",  # convert
-    "harness_adapters.cli_demo:add_demo_command",  # demo
-    "harness_adapters.cli_demo:add_plot_command",  # plot
-    "harness_adapters.cli_demo:add_decisions_command",  # decisions
-    "harness_adapters.cli_demo:add_outcomes_command",  # outcomes
-    "harness_adapters.cli_train:add_build_sap_command",  # build-sap
-    "harness_adapters.cli_train:add_train_command",  # train
+    "harness_adapters.cli.list_adapters:add_list_adapters_command",  # list-adapters
+    "harness_adapters.cli.convert:add_convert_command",  # convert
+    "harness_adapters.cli.demo:add_demo_command",  # demo
+    "harness_adapters.cli.demo:add_plot_command",  # plot
+    "harness_adapters.cli.demo:add_decisions_command",  # decisions
+    "harness_adapters.cli.demo:add_outcomes_command",  # outcomes
+    "harness_adapters.cli.train:add_build_sap_command",  # build-sap
+    "harness_adapters.cli.train:add_train_command",  # train
 )
 EXIT_USAGE = 2
 """Exit status for a bad config, flag or file (argparse's convention)."""
@@ -48,6 +48,3 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"tagavlm {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -192,7 +192,7 @@ def write_report(
     ``metrics.json``); ``episode_pngs`` are (already written PNG, caption) pairs, ideally inside
     ``folder/episodes``; ``extra`` is stored under ``"run"`` in metrics.json (config, timings).
     """
-    from harness_adapters.plotting import plot_metrics_bars
+    from harness_adapters.analysis.plotting import plot_metrics_bars
 
     out = Path(folder)
     out.mkdir(parents=True, exist_ok=True)

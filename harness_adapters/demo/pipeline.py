@@ -14,7 +14,7 @@ On a machine with no Matterport data and no GPU it shows the whole system workin
 5. **eval**: both models and the ``random`` / ``stop`` / ``shortest`` baselines on synthetic
    ``val_unseen`` through the built-in harness (:func:`harness_adapters.builtin.evaluate.run_evaluation`);
 6. **report**: one table (printed), ``metrics.json``, ``table.md``, a bar chart, top-down maps of a
-   few episodes and ``report.html`` (:mod:`harness_adapters.report`, :mod:`harness_adapters.plotting`).
+   few episodes and ``report.html`` (:mod:`harness_adapters.analysis.report`, :mod:`harness_adapters.analysis.plotting`).
 
 Every expensive product is cached under the cache folder (``--cache``, ``$TAGAVLM_CACHE`` or
 ``.cache/demo``) in a sub-folder named by the hash of everything that determines it, so a second
@@ -245,7 +245,7 @@ class DemoResult:
     """Agent name -> the harness's metrics.json (DUET keys, rates x100)."""
     table_markdown: str
     report: Any
-    """:class:`harness_adapters.report.ReportPaths`."""
+    """:class:`harness_adapters.analysis.report.ReportPaths`."""
     timings: dict[str, float]
     """Seconds per phase (cached phases take almost none)."""
     cached: dict[str, bool]
@@ -526,7 +526,7 @@ def tagavlm_agent_options(cfg: DemoConfig, checkpoint: Path, world: Any) -> dict
 
 def pick_episodes(results_path: Path, count: int) -> list[str]:
     """Episodes worth a picture: alternately a success and a failure, those with a backtrack first."""
-    from harness_adapters.plotting import agent_hops, nested_path, read_results
+    from harness_adapters.analysis.plotting import agent_hops, nested_path, read_results
 
     if count == 0:
         return []
@@ -553,8 +553,8 @@ def write_demo_report(cfg: DemoConfig, world: Any, metrics: dict[str, dict[str, 
                       extra: dict[str, Any]) -> Any:
     """The report folder from the evaluation runs (episode maps of the full model)."""
     from harness_adapters.builtin.evaluate import RESULTS_FILE
-    from harness_adapters.plotting import plot_results
-    from harness_adapters.report import REPORT_FILES, write_report
+    from harness_adapters.analysis.plotting import plot_results
+    from harness_adapters.analysis.report import REPORT_FILES, write_report
 
     folder = Path(cfg.output_dir) / "report"
     episodes_dir = folder / REPORT_FILES["episodes"]
@@ -576,7 +576,7 @@ def write_demo_report(cfg: DemoConfig, world: Any, metrics: dict[str, dict[str, 
 
 def run_demo(cfg: DemoConfig, retrain: bool = False, log: Log = _stderr_log) -> DemoResult:
     """All phases of the demo (see the module docstring); cached products are reused."""
-    from harness_adapters.report import markdown_table, table_row
+    from harness_adapters.analysis.report import markdown_table, table_row
 
     cache = cfg.resolved_cache_dir()
     runs = Path(cfg.output_dir) / "runs"

@@ -10,7 +10,7 @@ on the floors the episode touches are drawn (see :data:`FLOOR_MARGIN_M`).
 matplotlib is an optional dependency (``pip install tagavlm-plugin[plot]``); it is imported
 lazily with the non-interactive Agg backend so plotting works on headless machines.
 
-    from harness_adapters.plotting import EpisodeMap, plot_episode_map
+    from harness_adapters.analysis.plotting import EpisodeMap, plot_episode_map
     plot_episode_map(EpisodeMap(...), "runs/x/report/episode_0.png")
 """
 from __future__ import annotations

@@ -15,7 +15,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from harness_adapters.decisions import DEFAULT_MODES, MODES
+from harness_adapters.analysis.decisions import DEFAULT_MODES, MODES
 
 
 def add_plot_command(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -40,7 +40,7 @@ def add_plot_command(subparsers: argparse._SubParsersAction) -> argparse.Argumen
 
 
 def run_plot_command(args: argparse.Namespace) -> int:
-    from harness_adapters.plotting import plot_results
+    from harness_adapters.analysis.plotting import plot_results
 
     if args.episodes is not None and args.episodes < 1:
         print(f"tagavlm plot: --episodes must be >= 1, got {args.episodes}", file=sys.stderr)
@@ -80,7 +80,7 @@ def add_demo_command(subparsers: argparse._SubParsersAction) -> argparse.Argumen
 
 
 def run_demo_command(args: argparse.Namespace) -> int:
-    from harness_adapters.demo import load_demo_config, run_demo
+    from harness_adapters.demo.pipeline import load_demo_config, run_demo
 
     config = load_demo_config(args.config, args.overrides, cache_dir=args.cache, output_dir=args.output)
     result = run_demo(config, retrain=args.retrain)
@@ -133,8 +133,8 @@ def add_decisions_command(subparsers: argparse._SubParsersAction) -> argparse.Ar
 
 
 def run_decisions_command(args: argparse.Namespace) -> int:
-    from harness_adapters.decisions import check_modes, probe_checkpoint
-    from harness_adapters.demo import load_demo_config
+    from harness_adapters.analysis.decisions import check_modes, probe_checkpoint
+    from harness_adapters.demo.pipeline import load_demo_config
     from tagavlm_plugin.image_stores import ImageStoreConfig
 
     if args.samples < 1 or args.max_instructions < 1:
@@ -191,7 +191,7 @@ def add_outcomes_command(subparsers: argparse._SubParsersAction) -> argparse.Arg
 
 
 def run_outcomes_command(args: argparse.Namespace) -> int:
-    from harness_adapters.outcomes import episode_outcomes, markdown
+    from harness_adapters.analysis.outcomes import episode_outcomes, markdown
 
     names = args.names or [path.parent.name or str(path) for path in args.results]
     if len(names) != len(args.results):

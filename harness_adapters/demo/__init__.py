@@ -1,0 +1,1 @@
+"""``tagavlm demo``: the synthetic world end to end (:mod:`harness_adapters.demo.pipeline`)."""
