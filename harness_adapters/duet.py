@@ -1,11 +1,23 @@
 """Drop-in agent for a DUET checkout: any :class:`~tagavlm_plugin.agent_api.NavAgent` (TagaVLM by
 default) behind DUET's agent contract (``../shared/docs/DESIGN.md`` §3, "DUET agent contract").
 
-Inside DUET's ``main_nav.py`` (three lines, see README "Using TagaVLM inside DUET")::
+Inside DUET's ``map_nav_src/r2r/main_nav.py`` one line changes (README "Using TagaVLM inside DUET")::
 
-    from harness_adapters.duet import TagaVLMDuetAgent as GMapNavAgent
-    parser.add_argument("--tagavlm_config", default="eval_configs/r2r_val_unseen_tagavlm_0.5b.yaml")
-    # run DUET's usual evaluation (--test); the adapter builds TagaVLM from args.tagavlm_config
+    from harness_adapters.duet import TagaVLMDuetAgent as GMapNavAgent   # was: from r2r.agent import GMapNavAgent
+
+and DUET's usual evaluation runs with our options on its command line: ``--tagavlm_config YAML``
+(TagaVLM's eval config or agent config), ``--tagavlm_set key=value ...`` (overrides of its agent
+options) and ``--tagavlm_agent NAME`` (any agent of the built-in registry: ``tagavlm`` (default),
+``shortest``, ``random``, ``stop``). DUET's and MapGPT's ``parse_args`` use ``parse_known_args``,
+which drops flags they do not declare, so the adapter reads each of these options from ``args``
+when the harness's parser declares it and from the command line (``sys.argv``) otherwise.
+
+``main_nav`` builds the agent once, with the *train* env, and then assigns ``agent.env`` per split.
+An agent built by name from the registry therefore gets a live view of the adapter's env
+(:class:`CurrentEnv`): every lookup in ``env.shortest_paths`` (or any other mapping or method of
+the env) reads the env the adapter holds at that moment, so ``--tagavlm_agent shortest`` walks
+``val_unseen`` with ``val_unseen``'s paths. ``agent=`` may likewise be a callable
+``agent(current_env) -> NavAgent``.
 
 What the adapter does per batch (``rollout``): ``env.reset()`` once, one :class:`Episode` per
 observation, then up to ``max_action_len`` rounds of ``agent.act_batch`` over the episodes that
@@ -22,13 +34,18 @@ because a silent teleport across the map would inflate every metric.
 from __future__ import annotations
 
 import abc
+import argparse
 import logging
+import sys
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from types import SimpleNamespace
+from typing import Any, Sequence, Union
 
 from harness_adapters.builtin.candidates import view_elevation, view_heading
 from harness_adapters.registry import AdapterInfo
 from tagavlm_plugin.agent_api import PRIVILEGED_KEYS, Action, Episode, NavAgent
+from tagavlm_plugin.config_utils import ConfigError, apply_overrides, read_yaml
 from tagavlm_plugin.constants import MAX_DECISIONS
 
 logger = logging.getLogger(__name__)
@@ -37,8 +54,124 @@ TAGAVLM_CONFIG_ARG = "tagavlm_config"
 """``args`` attribute holding the YAML that configures TagaVLM (an eval config or an agent config)."""
 TAGAVLM_OVERRIDES_ARG = "tagavlm_set"
 """``args`` attribute holding ``key=value`` overrides applied to that YAML's agent options."""
+TAGAVLM_AGENT_ARG = "tagavlm_agent"
+"""``args`` attribute naming the registry agent to run (``tagavlm``, ``shortest``, ``random``, ``stop``)."""
+DEFAULT_AGENT = "tagavlm"
 MAX_ACTION_LEN_ARG = "max_action_len"
 """DUET's decision-budget argument."""
+SEED_ARG = "seed"
+"""DUET's and MapGPT's ``--seed``: the seed of a stochastic baseline unless ``agent_options.seed`` is set."""
+AGENT_OPTIONS_SECTION = "agent_options"
+
+AgentSpec = Union[NavAgent, Callable[[Any], NavAgent], None]
+"""What ``agent=`` accepts: a NavAgent, a callable ``(current_env) -> NavAgent``, or ``None`` (by name)."""
+
+
+def tagavlm_options_parser() -> argparse.ArgumentParser:
+    """The adapter's own options, as they are written on DUET's or MapGPT's command line."""
+    parser = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    parser.add_argument(f"--{TAGAVLM_CONFIG_ARG}", default=None,
+                        help="YAML configuring the agent (eval config: its agent_options; or a bare options mapping)")
+    parser.add_argument(f"--{TAGAVLM_OVERRIDES_ARG}", nargs="+", action="extend", default=None, metavar="KEY=VALUE",
+                        help="overrides of the agent options, e.g. decode=generate")
+    parser.add_argument(f"--{TAGAVLM_AGENT_ARG}", default=None, metavar="NAME",
+                        help=f"registry agent to run (default {DEFAULT_AGENT})")
+    return parser
+
+
+def tagavlm_options(args: Any, argv: Sequence[str] | None = None) -> SimpleNamespace:
+    """``tagavlm_config``, ``tagavlm_set`` and ``tagavlm_agent`` for this run.
+
+    Each comes from ``args`` when the harness's parser declares it (the attribute exists), else
+    from ``argv`` (default ``sys.argv[1:]``): DUET's and MapGPT's parsers drop unknown flags.
+    """
+    parsed = None
+    values = {}
+    for name in (TAGAVLM_CONFIG_ARG, TAGAVLM_OVERRIDES_ARG, TAGAVLM_AGENT_ARG):
+        if hasattr(args, name):
+            values[name] = getattr(args, name)
+            continue
+        if parsed is None:
+            parsed, _ = tagavlm_options_parser().parse_known_args(sys.argv[1:] if argv is None else list(argv))
+        values[name] = getattr(parsed, name)
+    values[TAGAVLM_OVERRIDES_ARG] = list(values[TAGAVLM_OVERRIDES_ARG] or [])
+    values[TAGAVLM_AGENT_ARG] = values[TAGAVLM_AGENT_ARG] or DEFAULT_AGENT
+    return SimpleNamespace(**values)
+
+
+class _CurrentMapping(Mapping):
+    """A mapping attribute of whichever env ``holder.env`` is at each lookup."""
+
+    def __init__(self, holder: Any, name: str) -> None:
+        self._holder = holder
+        self._name = name
+
+    def _target(self) -> Mapping:
+        return getattr(self._holder.env, self._name)
+
+    def __getitem__(self, key: Any) -> Any:
+        try:
+            return self._target()[key]
+        except KeyError:
+            raise KeyError(f"{key!r} is not in env.{self._name} of the current env "
+                           f"({getattr(self._holder.env, 'name', type(self._holder.env).__name__)})") from None
+
+    def __iter__(self) -> Iterator:
+        return iter(self._target())
+
+    def __len__(self) -> int:
+        return len(self._target())
+
+
+class CurrentEnv:
+    """A live view of ``holder.env`` for agents built before the harness swaps envs.
+
+    A mapping attribute (``shortest_paths``, ``shortest_distances``, ``graphs``, ...) comes back
+    as a mapping that reads the current env at every lookup, a method as a function that calls the
+    current env's method; anything else is the current env's value at the time it is read.
+    """
+
+    def __init__(self, holder: Any) -> None:
+        self._holder = holder
+
+    def __getattr__(self, name: str) -> Any:
+        value = getattr(self._holder.env, name)
+        if isinstance(value, Mapping):
+            return _CurrentMapping(self._holder, name)
+        if callable(value):
+            return lambda *args, **kwargs: getattr(self._holder.env, name)(*args, **kwargs)
+        return value
+
+
+def _agent_options(options: SimpleNamespace) -> dict:
+    """``agent_options`` of a registry agent: the YAML's section (or the bare YAML), then ``--tagavlm_set``."""
+    path = getattr(options, TAGAVLM_CONFIG_ARG)
+    data = read_yaml(path) if path else {}
+    if AGENT_OPTIONS_SECTION in data:
+        data = data[AGENT_OPTIONS_SECTION]
+        if not isinstance(data, dict):
+            raise ConfigError(f"{path}: {AGENT_OPTIONS_SECTION} must be a mapping")
+    return apply_overrides(dict(data), getattr(options, TAGAVLM_OVERRIDES_ARG))
+
+
+def build_agent_from_args(args: Any, env: Any, argv: Sequence[str] | None = None) -> NavAgent:
+    """The NavAgent named by ``--tagavlm_agent`` (default TagaVLM), built on ``env``.
+
+    ``tagavlm`` is configured by ``--tagavlm_config`` (required) and ``--tagavlm_set``; any other
+    registry agent takes its ``agent_options`` from the same YAML (if given) and overrides, and
+    its seed from ``agent_options.seed`` or the harness's ``args.seed``.
+    """
+    from harness_adapters.builtin.agents import available_agents, build_agent
+
+    options = tagavlm_options(args, argv)
+    name = getattr(options, TAGAVLM_AGENT_ARG)
+    if name not in available_agents():
+        raise ConfigError(f"--{TAGAVLM_AGENT_ARG}: unknown agent {name!r} (available: {', '.join(available_agents())})")
+    if name == DEFAULT_AGENT:
+        return build_tagavlm_from_args(options)
+    eval_config = SimpleNamespace(agent=name, agent_options=_agent_options(options),
+                                  seed=int(getattr(args, SEED_ARG, None) or 0))
+    return build_agent(name, eval_config, env)
 
 
 def view_angles(point_id: int) -> tuple[float, float]:
@@ -66,6 +199,16 @@ def episode_from_observation(ob: dict) -> Episode:
     except KeyError as exc:
         raise KeyError(f"observation lacks key {exc.args[0]!r} needed to start an episode "
                        f"(has: {sorted(ob)})") from None
+
+
+def option_index(ob: dict, action: Action) -> int:
+    """MapGPT's ``a_t`` of one decision: 0 = stop, ``k`` = the ``k``-th candidate (1-based) of ``ob``.
+
+    A global action of several hops is recorded by its first hop, the candidate it leaves through.
+    """
+    if action.stop:
+        return 0
+    return [c["viewpointId"] for c in ob["candidate"]].index(action.path[0]) + 1
 
 
 @dataclass
@@ -100,13 +243,23 @@ class HarnessNavAgent(abc.ABC):
     """DUET-style evaluation loop around a :class:`NavAgent`; subclasses define how a move is made.
 
     Holds no harness imports, so it also runs on the built-in harness's DUET-compatible env.
+    ``agent`` is a NavAgent, a callable ``(current_env) -> NavAgent``, or ``None``: the agent named
+    by ``--tagavlm_agent`` (TagaVLM by default). A callable and a named agent see
+    :class:`CurrentEnv`, so they keep working when the harness assigns ``agent.env`` per split.
     """
 
-    def __init__(self, args: Any, env: Any, rank: int = 0, agent: NavAgent | None = None) -> None:
+    def __init__(self, args: Any, env: Any, rank: int = 0, agent: AgentSpec = None) -> None:
         self.args = args
         self.env = env
         self.rank = rank
-        self.agent = agent if agent is not None else build_tagavlm_from_args(args)
+        self.current_env = CurrentEnv(self)
+        if agent is None:
+            agent = build_agent_from_args(args, self.current_env)
+        elif not isinstance(agent, NavAgent) and callable(agent):
+            agent = agent(self.current_env)
+        if not isinstance(agent, NavAgent):
+            raise TypeError(f"agent= must be a NavAgent or a callable returning one, got {type(agent).__name__}")
+        self.agent = agent
         self.max_decisions = int(getattr(args, MAX_ACTION_LEN_ARG, None) or MAX_DECISIONS)
         agent_budget = getattr(self.agent, "max_decisions", None)
         if agent_budget is not None and agent_budget != self.max_decisions:
@@ -169,15 +322,22 @@ class HarnessNavAgent(abc.ABC):
 
     def rollout(self, **kwargs: Any) -> list[dict[str, Any]]:
         """One batch: reset the env, let the agent decide until every element stops or the budget ends."""
-        obs = self.env.reset()
+        return self._run_batch(self.env.reset())
+
+    def _run_batch(self, obs: list[dict]) -> list[dict[str, Any]]:
+        """Drive the agent from the first observations ``obs`` of a fresh batch; one trajectory each.
+
+        A trajectory holds ``instr_id``, ``path`` (DUET's nested format), ``details`` (the agent's
+        scores per decision) and ``a_t`` (MapGPT's per-decision option, see :func:`option_index`).
+        """
         privileged = bool(getattr(self.agent, "requires_privileged", False))
         states = [
             _EpisodeState(scan=ob["scan"], trajectory={"instr_id": ob["instr_id"], "path": [[ob["viewpoint"]]],
-                                                      "details": {"scores": []}})
+                                                      "details": {"scores": []}, "a_t": {}})
             for ob in obs
         ]
         self.agent.reset_batch([episode_from_observation(ob) for ob in obs])
-        for _ in range(self.max_decisions):
+        for t in range(self.max_decisions):
             active = [i for i, st in enumerate(states) if not st.ended]
             if not active:
                 break
@@ -190,6 +350,9 @@ class HarnessNavAgent(abc.ABC):
             movers = []
             for i, action in zip(active, actions):
                 st = states[i]
+                if not action.stop:
+                    st.check_path(obs[i]["viewpoint"], action.path, self.agent.name)
+                st.trajectory["a_t"][t] = option_index(obs[i], action)
                 if action.scores is not None:
                     st.trajectory["details"]["scores"].append({k: float(v) for k, v in action.scores.items()})
                 if action.stop:
@@ -203,15 +366,17 @@ class HarnessNavAgent(abc.ABC):
     @abc.abstractmethod
     def _execute(self, obs: list[dict], movers: list[tuple[int, Action]],
                  states: list[_EpisodeState]) -> list[dict]:
-        """Move every ``(batch index, action)`` of ``movers`` in the simulator, record the path in
-        ``states[i].trajectory``, and return fresh observations for the whole batch."""
+        """Move every ``(batch index, action)`` of ``movers`` (paths already checked to follow observed
+        edges) in the simulator, record the path in ``states[i].trajectory``, and return fresh
+        observations for the whole batch."""
 
 
 class TagaVLMDuetAgent(HarnessNavAgent):
     """DUET's agent contract: ``TagaVLMDuetAgent(args, env, rank=0)``; ``test()``, ``rollout()``, ``get_results()``.
 
-    ``agent`` defaults to TagaVLM built from ``args.tagavlm_config``; pass any NavAgent to run it
-    (e.g. a baseline) inside DUET instead. Works for any ``env.batch_size``.
+    ``agent`` defaults to the agent named by ``--tagavlm_agent`` (TagaVLM, built from
+    ``--tagavlm_config``); pass a NavAgent, or a callable ``(current_env) -> NavAgent``, to run
+    another one inside DUET instead. Works for any ``env.batch_size``.
     """
 
     def _execute(self, obs: list[dict], movers: list[tuple[int, Action]],
@@ -221,7 +386,6 @@ class TagaVLMDuetAgent(HarnessNavAgent):
         for i, action in movers:
             st = states[i]
             start = obs[i]["viewpoint"]
-            st.check_path(start, action.path, self.agent.name)
             st.trajectory["path"].append(list(action.path))
             before_target = action.path[-2] if len(action.path) > 1 else start
             heading, elevation = view_angles(st.seen_views[before_target][action.path[-1]])
@@ -237,8 +401,9 @@ def build_tagavlm_from_args(args: Any) -> NavAgent:
     """
     path = getattr(args, TAGAVLM_CONFIG_ARG, None)
     if not path:
-        raise ValueError(f"args.{TAGAVLM_CONFIG_ARG} is not set: add a --{TAGAVLM_CONFIG_ARG} argument "
-                         f"naming a YAML (e.g. eval_configs/r2r_val_unseen_tagavlm_0.5b.yaml), or pass agent=")
+        raise ValueError(f"{TAGAVLM_CONFIG_ARG} is not set: pass --{TAGAVLM_CONFIG_ARG} YAML on the harness's command "
+                         f"line (e.g. eval_configs/r2r_val_unseen_tagavlm_0.5b.yaml), --{TAGAVLM_AGENT_ARG} NAME for "
+                         f"another registry agent, or agent=")
     from tagavlm_plugin.agent import TagaVLMAgent, load_agent_config
 
     config = load_agent_config(path, list(getattr(args, TAGAVLM_OVERRIDES_ARG, None) or []))
@@ -247,7 +412,8 @@ def build_tagavlm_from_args(args: Any) -> NavAgent:
 
 ADAPTER = AdapterInfo(
     name="duet",
-    description="DUET drop-in: TagaVLMDuetAgent(args, env, rank=0) wraps any NavAgent (TagaVLM by default); teleporting moves",
+    description="DUET drop-in: TagaVLMDuetAgent(args, env, rank=0) wraps any NavAgent (TagaVLM or "
+                "--tagavlm_agent NAME); teleporting moves",
     agent_factory=f"{__name__}:TagaVLMDuetAgent",
 )
 """Entry point of group ``tagavlm.harness_adapters`` (``setup.py``); the factory is the agent class."""

@@ -60,12 +60,13 @@ class SimState:
     step: int = 0
 
 
-def make_world(seed: int = 0, rows: int = 3, cols: int = 4) -> dict[str, nx.Graph]:
-    """Two scans of jittered grid houses; a few edges removed, a few diagonals added."""
+def make_world(seed: int = 0, rows: int = 3, cols: int = 4, scan_prefix: str = "scan") -> dict[str, nx.Graph]:
+    """Two scans (``{scan_prefix}0``, ``{scan_prefix}1``) of jittered grid houses; a few edges
+    removed, a few diagonals added."""
     rng = random.Random(seed)
     graphs = {}
     for s in range(2):
-        scan = f"scan{s}"
+        scan = f"{scan_prefix}{s}"
         g = nx.Graph()
         for r in range(rows):
             for c in range(cols):
@@ -203,11 +204,16 @@ def make_episodes(graphs: dict[str, nx.Graph], n: int, seed: int = 1) -> list[di
 
 
 class FakeDuetEnv:
-    """DUET's ``R2RNavBatch`` surface. ``strip_privileged`` deletes gt_path/distance/path_id from obs."""
+    """DUET's ``R2RNavBatch`` surface. ``strip_privileged`` deletes gt_path/distance/path_id from obs.
+
+    ``name`` is the split; envs of different ``scan_prefix`` share no scan (as DUET's train and
+    val_unseen splits), so an agent holding one env's ``shortest_paths`` fails on the other.
+    """
 
     def __init__(self, batch_size: int = 4, n_episodes: int = 10, seed: int = 0, strip_privileged: bool = False,
-                 img_root: str | None = None) -> None:
-        self.graphs = make_world(seed)
+                 img_root: str | None = None, scan_prefix: str = "scan", name: str = "val_unseen") -> None:
+        self.name = name
+        self.graphs = make_world(seed, scan_prefix=scan_prefix)
         self.batch_size = batch_size
         self.data = make_episodes(self.graphs, n_episodes, seed + 1)
         self.env = FakeEnvBatch(self.graphs, batch_size)

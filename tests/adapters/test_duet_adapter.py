@@ -2,12 +2,15 @@
 from __future__ import annotations
 
 import math
+import sys
 from types import SimpleNamespace
 
 import pytest
 
-from harness_adapters.duet import TagaVLMDuetAgent, view_angles
+from harness_adapters.builtin.baselines import RandomAgent, ShortestAgent
+from harness_adapters.duet import CurrentEnv, TagaVLMDuetAgent, tagavlm_options, view_angles
 from tagavlm_plugin.agent_api import PRIVILEGED_KEYS, Action, NavAgent
+from tagavlm_plugin.config_utils import ConfigError
 from tests.adapters.fake_duet_env import FakeDuetEnv, FrontierAgent, candidates
 
 N_EPISODES = 10
@@ -181,11 +184,126 @@ def test_duet_adapter_on_builtin_env_equals_builtin_runner(data_dir):
 
 def test_privileged_baseline_inside_duet_uses_the_envs_own_shortest_paths_and_metrics():
     """Our oracle baseline run through the adapter on DUET's env objects reaches every goal."""
-    from harness_adapters.builtin.baselines import ShortestAgent
-
     env = FakeDuetEnv(batch_size=4, n_episodes=N_EPISODES)
     duet = TagaVLMDuetAgent(SimpleNamespace(), env, agent=ShortestAgent(env.shortest_paths))
     avg, per_episode = duet.evaluate()
     assert avg["sr"] == 100.0 and max(per_episode["nav_error"]) == 0.0
     got = {r["instr_id"]: [vp for step in r["trajectory"] for vp in step] for r in duet.get_results()}
     assert all(got[item["instr_id"]] == item["path"] for item in env.data)
+
+
+# --- DUET's main_nav: one agent built with the train env, ``agent.env`` swapped per split ---------
+
+SPLITS = {"val_seen": "seen", "val_unseen": "unseen"}
+"""Split -> scan prefix of its fake env (no scan shared with the train env or with each other)."""
+
+
+def _main_nav_valid(args, agent=None, batch_size: int = 3):
+    """DUET's ``main_nav.valid`` control flow: the agent built on the train env, then per split
+    ``agent.env = env``, ``test(...)``, ``get_results()`` and that env's ``eval_metrics``."""
+    train_env = FakeDuetEnv(batch_size=batch_size, n_episodes=N_EPISODES, scan_prefix="train", name="train")
+    kwargs = {} if agent is None else {"agent": agent}
+    duet = TagaVLMDuetAgent(args, train_env, rank=0, **kwargs)
+    out = {}
+    for split, prefix in SPLITS.items():
+        env = FakeDuetEnv(batch_size=batch_size, n_episodes=N_EPISODES, seed=len(out) + 1, scan_prefix=prefix,
+                          name=split)
+        duet.env = env
+        duet.test(use_dropout=False, feedback="argmax", iters=None)
+        preds = duet.get_results()
+        out[split] = (env, preds, env.eval_metrics(preds)[0])
+    return duet, out
+
+
+def _alone(env: FakeDuetEnv, agent: NavAgent) -> list[dict]:
+    """The same split run by an adapter built directly on its env (no swap): the expected results."""
+    fresh = FakeDuetEnv(batch_size=env.batch_size, n_episodes=N_EPISODES, seed=int(env.name == "val_unseen") + 1,
+                        scan_prefix=SPLITS[env.name], name=env.name)
+    duet = TagaVLMDuetAgent(SimpleNamespace(), fresh, agent=agent)
+    duet.test()
+    return duet.get_results()
+
+
+def test_shortest_by_name_reaches_every_goal_on_every_split_after_the_env_swap():
+    _, runs = _main_nav_valid(SimpleNamespace(tagavlm_agent="shortest", seed=0))
+    for env, preds, summary in runs.values():
+        assert summary["sr"] == 100.0 and len(preds) == N_EPISODES
+        assert all([vp for step in p["trajectory"] for vp in step] == item["path"] for p, item in zip(preds, env.data))
+
+
+def test_random_by_name_gives_the_seeded_walks_of_each_split():
+    seed = 7
+    _, runs = _main_nav_valid(SimpleNamespace(tagavlm_agent="random", tagavlm_set=["max_moves=3"], seed=seed))
+    for env, preds, _ in runs.values():
+        assert preds == _alone(env, RandomAgent(seed=seed, max_moves=3))
+        assert max(len(p["trajectory"]) for p in preds) == 1 + 3
+    _, reseeded = _main_nav_valid(SimpleNamespace(tagavlm_agent="random", tagavlm_set=[f"seed={seed + 1}"], seed=seed))
+    assert reseeded["val_unseen"][1] == _alone(runs["val_unseen"][0], RandomAgent(seed=seed + 1))
+    assert reseeded["val_unseen"][1] != runs["val_unseen"][1]
+
+
+def test_a_callable_agent_reads_the_current_env_and_a_fixed_one_fails_as_reported():
+    _, runs = _main_nav_valid(SimpleNamespace(), agent=lambda env: ShortestAgent(env.shortest_paths))
+    assert all(summary["sr"] == 100.0 for _, _, summary in runs.values())
+    train_env = FakeDuetEnv(batch_size=1, n_episodes=1, scan_prefix="train", name="train")
+    with pytest.raises((KeyError, ValueError), match="seen0|seen1"):
+        _main_nav_valid(SimpleNamespace(), agent=ShortestAgent(train_env.shortest_paths))
+
+
+def test_current_env_view_reads_through_to_the_env_held_now():
+    holder = SimpleNamespace(env=FakeDuetEnv(batch_size=1, n_episodes=1, scan_prefix="a", name="a"))
+    view = CurrentEnv(holder)
+    paths = view.shortest_paths
+    assert set(paths) == {"a0", "a1"} and view.name == "a"
+    holder.env = FakeDuetEnv(batch_size=1, n_episodes=1, scan_prefix="b", name="b")
+    assert set(paths) == {"b0", "b1"} and len(paths) == 2 and view.name == "b"
+    with pytest.raises(KeyError, match=r"'a0' is not in env.shortest_paths of the current env \(b\)"):
+        paths["a0"]
+    assert view.eval_metrics([])[0]["sr"] == 0.0
+
+
+def _duet_parse_args(argv):
+    """DUET's ``r2r/parser.py`` reads its flags with ``parse_known_args``: ours are dropped, not refused."""
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--batch_size", type=int, default=8)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--test", action="store_true")
+    args, _ = parser.parse_known_args(argv)
+    return args
+
+
+def test_options_come_from_the_command_line_when_duets_parser_drops_them(monkeypatch):
+    argv = ["--test", "--tagavlm_agent", "random", "--batch_size", "2", "--tagavlm_set", "max_moves=2", "seed=5",
+            "--tagavlm_config", "x.yaml", "--seed", "1"]
+    args = _duet_parse_args(argv)
+    assert not hasattr(args, "tagavlm_agent")
+    options = tagavlm_options(args, argv)
+    assert (options.tagavlm_agent, options.tagavlm_set, options.tagavlm_config) == ("random", ["max_moves=2", "seed=5"],
+                                                                                   "x.yaml")
+    # a harness parser that declares an option wins over the command line
+    declared = SimpleNamespace(tagavlm_agent="stop")
+    assert tagavlm_options(declared, argv).tagavlm_agent == "stop"
+    assert tagavlm_options(SimpleNamespace(), []).tagavlm_agent == "tagavlm"
+    monkeypatch.setattr(sys, "argv", ["r2r/main_nav.py", "--test", "--tagavlm_agent", "shortest"])
+    _, runs = _main_nav_valid(_duet_parse_args(sys.argv[1:]))
+    assert all(summary["sr"] == 100.0 for _, _, summary in runs.values())
+
+
+def test_agent_options_from_a_baseline_eval_config(tmp_path):
+    config = tmp_path / "random.yaml"
+    config.write_text("agent: random\nseed: 0\nagent_options:\n  max_moves: 1\n")
+    duet = TagaVLMDuetAgent(SimpleNamespace(tagavlm_agent="random", tagavlm_config=str(config), seed=2),
+                            FakeDuetEnv(batch_size=1, n_episodes=1))
+    assert isinstance(duet.agent, RandomAgent) and (duet.agent.max_moves, duet.agent.seed) == (1, 2)
+
+
+def test_unknown_agent_name_or_option_is_a_clear_config_error():
+    env = FakeDuetEnv(batch_size=1, n_episodes=1)
+    with pytest.raises(ConfigError, match=r"--tagavlm_agent: unknown agent 'gpt' \(available: .*random.*shortest"):
+        TagaVLMDuetAgent(SimpleNamespace(tagavlm_agent="gpt"), env)
+    with pytest.raises(ConfigError, match="agent_options.foo"):
+        TagaVLMDuetAgent(SimpleNamespace(tagavlm_agent="stop", tagavlm_set=["foo=1"]), env)
+    with pytest.raises(TypeError, match="NavAgent or a callable"):
+        TagaVLMDuetAgent(SimpleNamespace(), env, agent=lambda env: "not an agent")
