@@ -12,6 +12,11 @@ options) and ``--tagavlm_agent NAME`` (any agent of the built-in registry: ``tag
 which drops flags they do not declare, so the adapter reads each of these options from ``args``
 when the harness's parser declares it and from the command line (``sys.argv``) otherwise.
 
+DUET's ``build_dataset`` calls ``AutoTokenizer.from_pretrained('bert-base-uncased')``
+(``models/vlnbert_init.py`` ``get_tokenizer``) before any agent exists and never uses the result; offline,
+put a ``bert-base-uncased`` tokenizer folder in the directory DUET runs from (``map_nav_src/``), or
+run with ``HF_HUB_OFFLINE=1`` on a Hugging Face cache that holds it (README).
+
 ``main_nav`` builds the agent once, with the *train* env, and then assigns ``agent.env`` per split.
 An agent built by name from the registry therefore gets a live view of the adapter's env
 (:class:`CurrentEnv`): every lookup in ``env.shortest_paths`` (or any other mapping or method of
