@@ -4,8 +4,10 @@ A command is a code-block line that runs ``tagavlm ...``, ``python -m harness_ad
 that module under ``accelerate launch`` / ``torchrun``. Each one is run through the real argument
 parser (:func:`harness_adapters.cli.build_parser`), so an unknown subcommand or flag fails here;
 ``eval`` / ``train`` / ``demo`` commands are then loaded into their config dataclasses with their
-``--config`` file and ``--set`` overrides, so a renamed field fails too. A path the command reads
-(``--config``, ``--data-dir``, ``--checkpoint``, convert's source, ...) must be one of:
+``--config`` file and ``--set`` overrides, so a renamed field fails too, and a ``train`` command whose
+config validates periodically must say where the data is (``--data-dir``). A path the command reads
+(``--config``, ``--data-dir``, ``--checkpoint``, convert's source, a ``--set`` checkpoint or image
+folder, ...) must be one of:
 
 * a file shipped in the repository (it must exist);
 * a placeholder the user fills in: ``$NAME`` (assigned in an earlier code-block line ``NAME=...``,
@@ -14,6 +16,8 @@ parser (:func:`harness_adapters.cli.build_parser`), so an unknown subcommand or 
   run's ``checkpoint.output_dir``, or a path named by an earlier non-``tagavlm`` line such as the
   synthetic-world generator or the ``save_pretrained`` snippet).
 
+A path that only the loaded config names (a shipped config's checkpoint or image folder) may also be
+named in the README's prose (in backticks): that is the README saying which file to provide first.
 So a README command either runs as written or says which file the user must provide first.
 """
 from __future__ import annotations
@@ -179,25 +183,36 @@ def _overrides(args: argparse.Namespace) -> list[str]:
     return list(getattr(args, "overrides", None) or getattr(args, "set", None) or [])
 
 
-def load_command_config(args: argparse.Namespace) -> object | None:
-    """The config object the command would run with (``--config`` + ``--set``), or None."""
+def _store_paths(store: object) -> list[object]:
+    return [store.path, store.views_path, store.skybox_root]
+
+
+def config_inputs(args: argparse.Namespace) -> list[str]:
+    """Load the config the command would run with (``--config`` + ``--set``) and return the files
+    and folders it names as inputs; raises what the command would raise for a bad config."""
+    paths: list[object] = []
     if args.command == "eval":
         from harness_adapters.builtin.evaluate import config_from_args
         from harness_adapters.builtin.tagavlm_factory import AGENT_NAME, agent_config_from_eval_config
 
         cfg = config_from_args(args)
         if cfg.agent == AGENT_NAME:
-            agent_config_from_eval_config(cfg)
-        return cfg
-    if args.command == "train":
+            agent = agent_config_from_eval_config(cfg)
+            paths += [agent.checkpoint, agent.tokenizer, *_store_paths(agent.image_store)]
+    elif args.command == "train":
+        from harness_adapters.cli.train import make_validation_callback
         from tagavlm_plugin.training.config import TrainConfig
 
-        return load_config(TrainConfig, args.config, _overrides(args))
-    if args.command == "demo":
+        cfg = load_config(TrainConfig, args.config, _overrides(args))
+        if cfg.validation.every_steps and cfg.validation.data_dir is None and args.data_dir is None:
+            make_validation_callback(cfg, None)  # raises the command's own error before touching data
+        paths += [cfg.model.init_from, cfg.model.tokenizer, *cfg.data.train, *_store_paths(cfg.data.image_store),
+                  cfg.validation.data_dir]
+    elif args.command == "demo":
         from harness_adapters.demo.pipeline import load_demo_config
 
-        return load_demo_config(args.config, _overrides(args), cache_dir=args.cache, output_dir=args.output)
-    return None
+        load_demo_config(args.config, _overrides(args), cache_dir=args.cache, output_dir=args.output)
+    return [str(path) for path in paths if path is not None]
 
 
 def _set_values(overrides: list[str], keys: tuple[str, ...]) -> list[str]:
@@ -242,6 +257,12 @@ def _covered(path: str, written: set[str]) -> bool:
     return any(p == w or p.startswith(w + "/") for w in written)
 
 
+def _available(path: str, written: set[str]) -> bool:
+    """A placeholder, a shipped file or something an earlier command writes."""
+    return ("$" in path or path.startswith(PLACEHOLDER_PREFIX) or (REPO_ROOT / path).exists()
+            or _covered(path, written))
+
+
 def check_readme(text: str) -> tuple[list[str], list[Command]]:
     """Problems of the README ``text`` (one line each, naming the README line) and its commands."""
     scan = scan_readme(text)
@@ -262,16 +283,18 @@ def check_readme(text: str) -> tuple[list[str], list[Command]]:
         for name in VARIABLE.findall(cmd.text):
             if name not in scan.assigned and f"${name}" not in scan.prose:
                 problems.append(f"{where}: placeholder ${name} is neither assigned in a code block nor explained")
-        unmarked = [path for path in read_paths(cmd, args)
-                    if "$" not in path and not path.startswith(PLACEHOLDER_PREFIX)
-                    and not (REPO_ROOT / path).exists() and not _covered(path, written)]
+        unmarked = [path for path in read_paths(cmd, args) if not _available(path, written)]
         problems += [f"{where}: {path} is not shipped, not written by an earlier command and not a "
                      f"placeholder ($NAME or {PLACEHOLDER_PREFIX}...)" for path in unmarked]
         if not unmarked:  # a missing config file is reported once, above
             try:
-                load_command_config(args)
+                named = config_inputs(args)
             except (ConfigError, FileNotFoundError, ValueError) as exc:
                 problems.append(f"{where}: {exc}")
+                named = []
+            problems += [f"{where}: its config reads {path}, which the README neither ships, writes earlier, "
+                         "marks as a placeholder nor names as a file to provide" for path in named
+                         if not _available(path, written) and f"`{path}" not in scan.prose]
         written.update(_norm(p) for p in written_paths(cmd, args))
     return problems, scan.commands
 
@@ -307,6 +330,7 @@ def _readme(*lines: str, prose: str = "") -> str:
     ("tagavlm eval --agent tagavlm --set agent_options.decod=generate", "agent_options"),
     ("tagavlm demo --set train.max_stepz=3", "unknown config key"),
     ("tagavlm eval --help", "--help exits"),
+    ("tagavlm train --config eval_configs/train_stage2_r2r.yaml", "validation.every_steps is set"),
 ])
 def test_a_bad_command_fails_the_check(line, expected):
     problems, commands = check_readme(_readme(line))
@@ -323,15 +347,29 @@ def test_a_bad_command_fails_the_check(line, expected):
             "tagavlm eval --agent random --data-dir data/world --split val_unseen"),
     _readme("tagavlm convert /path/to/ckpt checkpoints/mine",
             "tagavlm decisions --checkpoint checkpoints/mine --data-dir /path/to/data"),
-    _readme("tagavlm train --config eval_configs/train_stage2_r2r.yaml",
-            "tagavlm eval --agent tagavlm --data-dir /path/to/data --set agent_options.checkpoint=runs/train_stage2_r2r/final "
-            "--set agent_options.image_store.path=/path/to/views",
-            "tagavlm decisions --checkpoint runs/train_stage2_r2r/final --data-dir /path/to/data"),
+    _readme("tagavlm train --config eval_configs/train_stage2_r2r.yaml --data-dir /path/to/data",
+            "tagavlm eval --agent tagavlm --data-dir /path/to/data "
+            "--set agent_options.checkpoint=runs/train_stage2_r2r/final --set agent_options.image_store.path=/path/to",
+            "tagavlm decisions --checkpoint runs/train_stage2_r2r/final --data-dir /path/to/data",
+            prose="Provide `runs/train_stage1_r2r_aug/final`, `data/sap/r2r_train`, `data/views` and "
+                  "`data/matterport_skybox` first."),
     _readme("tagavlm eval \\", "    --agent stop --data-dir /path/to/data   # a comment"),
 ])
 def test_marked_shipped_and_written_paths_pass(readme):
     problems, commands = check_readme(readme)
     assert commands and not problems, problems
+
+
+def test_files_a_shipped_config_reads_must_be_named_in_the_prose():
+    line = "tagavlm train --config eval_configs/train_stage1_r2r_aug.yaml"
+    problems, _ = check_readme(_readme(line))
+    unnamed = sorted(p.split(" reads ")[1].split(",")[0] for p in problems)
+    assert unnamed == ["checkpoints/llava-ov-0.5b-tagavlm", "data/matterport_skybox", "data/sap/stage1_r2r_aug",
+                       "data/views"], problems
+    written = _readme("tagavlm convert /path/to/base checkpoints/llava-ov-0.5b-tagavlm",
+                      "tagavlm build-sap --data-dir /path/to/data --output data/sap/stage1_r2r_aug", line,
+                      prose="Provide `data/views` and `data/matterport_skybox/` first.")
+    assert check_readme(written)[0] == []
 
 
 def test_python_blocks_are_not_commands():
