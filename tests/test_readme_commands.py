@@ -349,7 +349,8 @@ def test_a_bad_command_fails_the_check(line, expected):
             "tagavlm decisions --checkpoint checkpoints/mine --data-dir /path/to/data"),
     _readme("tagavlm train --config eval_configs/train_stage2_r2r.yaml --data-dir /path/to/data",
             "tagavlm eval --agent tagavlm --data-dir /path/to/data "
-            "--set agent_options.checkpoint=runs/train_stage2_r2r/final --set agent_options.image_store.path=/path/to",
+            "--set agent_options.checkpoint=runs/train_stage2_r2r/final "
+            "--set agent_options.image_store.path=/path/to/views",
             "tagavlm decisions --checkpoint runs/train_stage2_r2r/final --data-dir /path/to/data",
             prose="Provide `runs/train_stage1_r2r_aug/final`, `data/sap/r2r_train`, `data/views` and "
                   "`data/matterport_skybox` first."),
