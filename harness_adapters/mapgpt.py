@@ -1,7 +1,7 @@
 """Drop-in agent for a MapGPT checkout: any NavAgent (TagaVLM by default) behind MapGPT's agent
 contract, moving the simulator the way MapGPT does.
 
-Inside MapGPT's ``vln/main_gpt.py`` one line changes (README "MapGPT")::
+Inside MapGPT's ``vln/main_gpt.py`` one line changes (README "Inside DUET, inside MapGPT, and comparing runs")::
 
     from harness_adapters.mapgpt import TagaVLMMapGPTAgent as GPTNavAgent   # was: from vln.gpt_agent import ...
 

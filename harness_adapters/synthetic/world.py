@@ -85,12 +85,12 @@ class WorldConfig:
     """Also connect diagonal neighbours of a room's viewpoint grid (``layout.generate_house``). Off,
     a node's candidates inside a room are ~90 degrees apart and a doorway is in the view towards one
     of them; on, 45-degree neighbours often share it, and the moves inside a room become much
-    harder to tell apart from the images (the README's demo section has the numbers)."""
+    harder to tell apart from the images (`docs/demo_findings.md` has the numbers)."""
     excluded_viewpoints_per_house: int = 1
     """Viewpoints with ``included = false`` (not navigable, like some Matterport sweeps)."""
     path_nodes: tuple[int, int] = (4, 7)
     """Inclusive range of viewpoints per path. R2R's paths have 5–7 (4–6 edges: 99% of ``R2R_train`` and
-    ``R2R_val_unseen``); the default also draws 4-node paths (30% of the demo's). The demo's README
+    ``R2R_val_unseen``); the default also draws 4-node paths (30% of the demo's). `docs/demo_findings.md`
     has the numbers of a 5–7 world."""
     render: RenderConfig = field(default_factory=RenderConfig)
     """Image sizes and camera optics."""
