@@ -50,7 +50,7 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Iterator, Sequence
 
 import numpy as np
 import torch
@@ -64,8 +64,6 @@ NUM_FACES = 6
 
 STRIP_TO_GL_TARGET = ("+Y", "+Z", "+X", "-Z", "-X", "-Y")
 """GL cube target of each face of the ``_skybox_small`` strip, left to right (``NavGraph.cpp``)."""
-
-_STRIP_FACE_OF_TARGET = {target: k for k, target in enumerate(STRIP_TO_GL_TARGET)}
 
 DEFAULT_WIDTH = 640
 DEFAULT_HEIGHT = 480
@@ -173,8 +171,31 @@ def _check_uint8_image(array: np.ndarray, what: str) -> np.ndarray:
     return array
 
 
+_TEXEL_DIRECTION = {
+    # GL target: direction of face coordinate (sc, tc) in [-1, 1]^2, the inverse of the GL table.
+    "+X": lambda sc, tc: (np.ones_like(sc), -tc, -sc),
+    "-X": lambda sc, tc: (-np.ones_like(sc), -tc, sc),
+    "+Y": lambda sc, tc: (sc, np.ones_like(sc), tc),
+    "-Y": lambda sc, tc: (sc, -np.ones_like(sc), -tc),
+    "+Z": lambda sc, tc: (sc, -tc, np.ones_like(sc)),
+    "-Z": lambda sc, tc: (-sc, -tc, -np.ones_like(sc)),
+}
+
+
+def cube_face_directions(face_size: int) -> np.ndarray:
+    """``(6, S, S, 3)`` unit sampling direction of every texel centre, strip order, row = ``t``, column = ``s``.
+
+    The reference's ``smooth`` strip is ``round(127.5·(1 + d))`` of exactly this; tests build direction
+    fields from it to check the camera geometry without any image.
+    """
+    centres = (np.arange(face_size) + 0.5) / face_size * 2.0 - 1.0
+    tc, sc = np.meshgrid(centres, centres, indexing="ij")
+    faces = np.stack([np.stack(_TEXEL_DIRECTION[target](sc, tc), axis=-1) for target in STRIP_TO_GL_TARGET])
+    return faces / np.linalg.norm(faces, axis=-1, keepdims=True)
+
+
 class CubeTexture:
-    """Six cube faces as a padded face atlas ``(1, 3, 6·(S+2), S+2)`` float32, in GL target order of rows.
+    """Six cube faces as a padded face atlas ``(1, C, 6·(S+2), S+2)`` float32 (C = 3 for images).
 
     Atlas block ``k`` holds strip face ``k`` (so block order = ``STRIP_TO_GL_TARGET``) with one
     replicated texel around it (``ATLAS_PAD``). Channel order is whatever the source array had.
@@ -196,10 +217,17 @@ class CubeTexture:
 
     @classmethod
     def from_faces(cls, faces: Sequence[np.ndarray], device: str | torch.device = "cpu") -> "CubeTexture":
-        """From six square ``(S, S, 3)`` uint8 faces in strip order (``STRIP_TO_GL_TARGET``)."""
+        """From six square ``(S, S, C)`` faces in strip order (``STRIP_TO_GL_TARGET``).
+
+        uint8 faces are images; float32 faces (any ``C``) are sampled unrounded by
+        :meth:`SkyboxRenderer.sample`, e.g. a field of directions for geometry checks.
+        """
         if len(faces) != NUM_FACES:
             raise ValueError(f"a cube map needs {NUM_FACES} faces, got {len(faces)}")
-        arrays = [_check_uint8_image(face, f"cube face {k}") for k, face in enumerate(faces)]
+        arrays = [np.asarray(face) for face in faces]
+        for k, face in enumerate(arrays):
+            if face.dtype not in (np.uint8, np.float32) or face.ndim != 3:
+                raise ValueError(f"cube face {k} must be a (S, S, C) uint8 or float32 array, got {face.dtype} {face.shape}")
         size = arrays[0].shape[0]
         for k, face in enumerate(arrays):
             if face.shape[:2] != (size, size):
@@ -209,10 +237,11 @@ class CubeTexture:
     @classmethod
     def _from_face_stack(cls, faces: np.ndarray, device: str | torch.device) -> "CubeTexture":
         tensor = torch.from_numpy(np.ascontiguousarray(faces)).to(device)  # (6, S, S, 3) uint8
-        tensor = tensor.permute(0, 3, 1, 2).float()  # (6, 3, S, S)
-        padded = F.pad(tensor, (ATLAS_PAD,) * 4, mode="replicate")  # (6, 3, S+2, S+2)
-        size = faces.shape[1]
-        atlas = padded.permute(1, 0, 2, 3).reshape(1, 3, NUM_FACES * (size + 2 * ATLAS_PAD), size + 2 * ATLAS_PAD)
+        tensor = tensor.permute(0, 3, 1, 2).float()  # (6, C, S, S)
+        padded = F.pad(tensor, (ATLAS_PAD,) * 4, mode="replicate")  # (6, C, S+2, S+2)
+        size, channels = faces.shape[1], faces.shape[-1]
+        atlas = padded.permute(1, 0, 2, 3).reshape(1, channels, NUM_FACES * (size + 2 * ATLAS_PAD),
+                                                   size + 2 * ATLAS_PAD)
         return cls(atlas.contiguous(), size)
 
     @property
@@ -229,7 +258,8 @@ def sample_cube(texture: CubeTexture, directions: torch.Tensor) -> torch.Tensor:
     x, y, z = (c.contiguous() for c in directions.reshape(1, -1, 1, 3).float().unbind(-1))
     grid = _atlas_grid(x, y, z, texture.face_size)  # (1, P, 1, 2)
     out = F.grid_sample(texture.atlas, grid, mode="bilinear", padding_mode="border", align_corners=False)
-    return out.reshape(3, -1).T.reshape(*shape, 3)
+    channels = texture.atlas.shape[1]
+    return out.reshape(channels, -1).T.reshape(*shape, channels)
 
 
 def _atlas_grid(x: torch.Tensor, y: torch.Tensor, z: torch.Tensor, face_size: int) -> torch.Tensor:
@@ -285,14 +315,14 @@ class SkyboxRenderer:
         mats = [model_view(rotation, float(h), float(e)).T for h, e in zip(headings, elevations)]
         return torch.from_numpy(np.stack(mats)).to(self.device, torch.float32)
 
-    def render(self, texture: CubeTexture, pose: Sequence[float] | np.ndarray, headings: Sequence[float],
-               elevations: Sequence[float]) -> torch.Tensor:
-        """``(N, H, W, 3)`` uint8 views (texture channel order) at the given headings/elevations (radians)."""
+    def _sample_chunks(self, texture: CubeTexture, pose: Sequence[float] | np.ndarray, headings: Sequence[float],
+                       elevations: Sequence[float]) -> Iterator[tuple[int, torch.Tensor]]:
+        """``(first view, (n, H, W, C) float texel values)`` for every ``VIEW_CHUNK`` of views."""
         if texture.device != self.device:
             raise ValueError(f"texture is on {texture.device} but the renderer on {self.device}")
         q = self.rotations(pose, headings, elevations)
         cam = self.camera
-        out = torch.empty((q.shape[0], cam.height, cam.width, 3), dtype=torch.uint8, device=self.device)
+        channels = texture.atlas.shape[1]
         for start in range(0, q.shape[0], VIEW_CHUNK):
             chunk = q[start:start + VIEW_CHUNK]
             n = chunk.shape[0]
@@ -300,9 +330,25 @@ class SkyboxRenderer:
                        - chunk[:, k, 2].view(n, 1, 1)) for k in range(3))  # v = Q·(X, Y, -1), (n, H, W)
             grid = _atlas_grid(x, y, z, texture.face_size).reshape(1, -1, cam.width, 2)
             sampled = F.grid_sample(texture.atlas, grid, mode="bilinear", padding_mode="border",
-                                    align_corners=False)  # (1, 3, n*H, W)
-            image = sampled[0].reshape(3, chunk.shape[0], cam.height, cam.width).permute(1, 2, 3, 0)
-            out[start:start + chunk.shape[0]] = image.round().clamp_(0.0, MAX_UINT8).to(torch.uint8)
+                                    align_corners=False)  # (1, C, n*H, W)
+            yield start, sampled[0].reshape(channels, n, cam.height, cam.width).permute(1, 2, 3, 0)
+
+    def sample(self, texture: CubeTexture, pose: Sequence[float] | np.ndarray, headings: Sequence[float],
+               elevations: Sequence[float]) -> torch.Tensor:
+        """``(N, H, W, C)`` float texel values before rounding (for float textures, e.g. direction fields)."""
+        return torch.cat([image for _, image in self._sample_chunks(texture, pose, headings, elevations)])
+
+    def render(self, texture: CubeTexture, pose: Sequence[float] | np.ndarray, headings: Sequence[float],
+               elevations: Sequence[float]) -> torch.Tensor:
+        """``(N, H, W, 3)`` uint8 views (texture channel order) at the given headings/elevations (radians).
+
+        GL converts the filtered value to 8 bits by rounding to nearest, as done here.
+        """
+        cam = self.camera
+        out = torch.empty((len(headings), cam.height, cam.width, texture.atlas.shape[1]), dtype=torch.uint8,
+                          device=self.device)
+        for start, image in self._sample_chunks(texture, pose, headings, elevations):
+            out[start:start + image.shape[0]] = image.round().clamp_(0.0, MAX_UINT8).to(torch.uint8)
         return out
 
     def render_discrete(self, texture: CubeTexture, pose: Sequence[float] | np.ndarray,
