@@ -10,7 +10,9 @@ an adjacent visited node. Harnesses keep them in different layouts:
 * the Matterport skybox strips ``{root}/{scan}/matterport_skybox_images/{vp}_skybox_small.jpg``
   (:class:`SkyboxPanoramaStore`);
 * nothing at all for panoramas, in which case one is stitched from the 12 horizon views
-  (:class:`StitchedPanoramaStore`).
+  (:class:`StitchedPanoramaStore`);
+* only the Matterport download (skybox strips or the six raw ``_sami`` faces) plus the connectivity
+  poses: discrete views rendered on demand as MatterSim would (:class:`SkyboxRenderStore`).
 
 Every store returns RGB ``PIL.Image.Image`` objects; a missing image raises ``FileNotFoundError``
 naming the file (and, for HDF5, the key), because a silently black picture would train or evaluate
@@ -22,10 +24,12 @@ a model on nothing.
 from __future__ import annotations
 
 import abc
+import json
+import math
 import os
 import threading
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Sequence
 
@@ -53,6 +57,12 @@ SKYBOX_FACES = 6
 
 SKYBOX_SIDE_FACES = slice(1, 5)
 """Faces 1..4: the 360° ring around the horizon, the part of the strip a panorama node shows."""
+
+IMAGE_STORE_KINDS = ("hdf5", "views", "skybox", "stitched", "skybox_render")
+"""The ``kind`` values of :class:`ImageStoreConfig`."""
+
+DATA_DIR_ENV = "TAGAVLM_DATA_DIR"
+"""The data folder the CLI falls back to (``r2r/``, ``connectivity/``); ``skybox_render`` finds poses there."""
 
 SkyboxFaces = Literal["sides", "all"]
 """``sides``: the four side faces (a 360° strip without the floor/ceiling faces); ``all``: the file."""
@@ -246,6 +256,142 @@ class SkyboxPanoramaStore(ImageStore):
             self.views.close()
 
 
+class SkyboxRenderStore(ImageStore):
+    """Discrete views rendered on demand from the Matterport skyboxes, as MatterSim renders them.
+
+    ``root`` is a Matterport scans folder (``{root}/{scan}/matterport_skybox_images/``) holding, per
+    viewpoint, either the ``{vp}_skybox_small.jpg`` strip or the six raw ``{vp}_skybox{0..5}_sami.jpg``
+    faces (detected per viewpoint; the strip wins when both exist; raw faces are area-downsized to
+    512 px in memory as ``downsize_skybox.py`` does, without its JPEG round trip). The camera pose of
+    each viewpoint comes from ``{connectivity}/{scan}_connectivity.json``. Nothing is pre-rendered:
+    the first request for a viewpoint decodes its skybox into a cube texture (kept in an LRU of
+    ``cache_viewpoints`` viewpoints, with the views rendered from it so far); each view is one
+    sampling call of :class:`~tagavlm_plugin.skybox_renderer.SkyboxRenderer`.
+
+    Panoramas are the skybox strip (the authors' node images), cropped like
+    :class:`SkyboxPanoramaStore` (``faces``). ``channel_order`` applies to the discrete views as in
+    :class:`HDF5ViewStore`: ``bgr-as-stored`` hands over the BGR pixels MatterSim returns read as RGB,
+    which is what the authors' checkpoint was trained on.
+    """
+
+    def __init__(self, root: str | os.PathLike, connectivity: str | os.PathLike, width: int = 640, height: int = 480,
+                 vfov_deg: float = 60.0, channel_order: ChannelOrder = "rgb", faces: SkyboxFaces = "sides",
+                 cache_viewpoints: int = 8, device: str = "cpu") -> None:
+        from .skybox_renderer import Camera, SkyboxRenderer
+
+        if channel_order not in ("rgb", "bgr-as-stored"):
+            raise ValueError(f"channel_order must be 'rgb' or 'bgr-as-stored', got {channel_order!r}")
+        if faces not in ("sides", "all"):
+            raise ValueError(f"faces must be 'sides' or 'all', got {faces!r}")
+        if cache_viewpoints < 1:
+            raise ValueError(f"cache_viewpoints must be >= 1, got {cache_viewpoints}")
+        self.root = Path(root)
+        self.connectivity = Path(connectivity)
+        if not self.root.is_dir():
+            raise FileNotFoundError(f"skybox folder not found: {self.root}")
+        if not self.connectivity.is_dir():
+            raise FileNotFoundError(f"connectivity folder not found: {self.connectivity}")
+        self.channel_order: ChannelOrder = channel_order
+        self.faces: SkyboxFaces = faces
+        self.cache_viewpoints = cache_viewpoints
+        self.renderer = SkyboxRenderer(Camera(width=width, height=height, vfov=math.radians(vfov_deg)), device=device)
+        self._poses: dict[str, dict[str, list[float]]] = {}
+        self._entries: OrderedDict[tuple[str, str], _RenderedViewpoint] = OrderedDict()
+        self._lock = threading.RLock()
+
+    def pose(self, scan: str, viewpoint: str) -> list[float]:
+        """The viewpoint's row-major 4x4 ``pose`` from the connectivity file (files read once per scan)."""
+        with self._lock:
+            poses = self._poses.get(scan)
+            if poses is None:
+                path = self.connectivity / f"{scan}_connectivity.json"
+                if not path.is_file():
+                    raise FileNotFoundError(f"connectivity file for scan {scan!r} not found: {path}")
+                try:
+                    items = json.loads(path.read_text(encoding="utf-8"))
+                    poses = {item["image_id"]: item["pose"] for item in items}
+                except (ValueError, TypeError, KeyError) as exc:
+                    raise ValueError(f"{path}: not a connectivity file with image_id/pose per viewpoint "
+                                     f"({exc})") from exc
+                self._poses[scan] = poses
+        if viewpoint not in poses:
+            where = self.connectivity / f"{scan}_connectivity.json"
+            raise FileNotFoundError(f"viewpoint {viewpoint!r} not in {where}")
+        return poses[viewpoint]
+
+    def _entry(self, scan: str, viewpoint: str) -> "_RenderedViewpoint":
+        from .skybox_renderer import (
+            CubeTexture,
+            detect_skybox_kind,
+            faces_to_strip,
+            load_sami_faces,
+            load_skybox_strip,
+            small_strip_path,
+        )
+
+        key = (scan, viewpoint)
+        with self._lock:
+            entry = self._entries.get(key)
+            if entry is not None:
+                self._entries.move_to_end(key)
+                return entry
+            pose = self.pose(scan, viewpoint)
+            if detect_skybox_kind(self.root, scan, viewpoint) == "small":
+                strip = load_skybox_strip(small_strip_path(self.root, scan, viewpoint))
+            else:
+                strip = faces_to_strip(load_sami_faces(self.root, scan, viewpoint))
+            entry = _RenderedViewpoint(strip, CubeTexture.from_strip(strip, self.renderer.device), pose)
+            self._entries[key] = entry
+            while len(self._entries) > self.cache_viewpoints:
+                self._entries.popitem(last=False)
+            return entry
+
+    def view_array(self, scan: str, viewpoint: str, view_index: int) -> np.ndarray:
+        """One rendered view ``(H, W, 3)`` uint8 in the configured channel order."""
+        index = _check_view_index(view_index)
+        with self._lock:
+            entry = self._entry(scan, viewpoint)
+            array = entry.views.get(index)
+            if array is None:
+                array = self.renderer.render_discrete(entry.texture, entry.pose, [index])[0].cpu().numpy()
+                entry.views[index] = array
+        if self.channel_order == "bgr-as-stored":
+            array = array[..., ::-1]
+        return np.ascontiguousarray(array)
+
+    def view(self, scan: str, viewpoint: str, view_index: int) -> Image.Image:
+        return Image.fromarray(self.view_array(scan, viewpoint, view_index), mode="RGB")
+
+    def panorama(self, scan: str, viewpoint: str) -> Image.Image:
+        with self._lock:
+            strip = self._entry(scan, viewpoint).strip
+        if self.faces == "all":
+            return Image.fromarray(strip, mode="RGB")
+        face = strip.shape[0]
+        sides = strip[:, SKYBOX_SIDE_FACES.start * face:SKYBOX_SIDE_FACES.stop * face]
+        return Image.fromarray(np.ascontiguousarray(sides), mode="RGB")
+
+    @property
+    def cached_viewpoints(self) -> list[tuple[str, str]]:
+        """``(scan, viewpoint)`` keys of the LRU, least recently used first."""
+        with self._lock:
+            return list(self._entries)
+
+    def close(self) -> None:
+        with self._lock:
+            self._entries.clear()
+
+
+@dataclass
+class _RenderedViewpoint:
+    """A viewpoint's decoded strip (RGB), its cube texture, its pose, and the views rendered so far."""
+
+    strip: np.ndarray
+    texture: Any
+    pose: list[float]
+    views: dict[int, np.ndarray] = field(default_factory=dict)
+
+
 class StitchedPanoramaStore(ImageStore):
     """Wraps any store; panoramas are always stitched from its 12 horizon views."""
 
@@ -358,13 +504,17 @@ def node_image(store: ImageStore, scan: str, spec: Any) -> Image.Image:
 class ImageStoreConfig:
     """Where the agent's images come from (maps onto the ``image_store`` section of eval configs)."""
 
-    kind: Literal["hdf5", "views", "skybox", "stitched"] = "views"
+    kind: Literal["hdf5", "views", "skybox", "stitched", "skybox_render"] = "views"
     """``hdf5``: the authors' HDF5 view file at ``path`` (panoramas stitched from its views, or read
     from ``skybox_root``); ``views``: MapGPT's view folder at ``path`` (same panorama rule);
     ``skybox``: skybox panoramas under ``path``, discrete views from ``views_path``;
-    ``stitched``: views from ``path`` (an HDF5 file by suffix, else a folder), panoramas always stitched."""
+    ``stitched``: views from ``path`` (an HDF5 file by suffix, else a folder), panoramas always stitched;
+    ``skybox_render``: a Matterport scans folder at ``path`` (skybox strips or raw ``_sami`` faces),
+    discrete views rendered on demand with the camera poses of ``connectivity`` (no MatterSim, no
+    pre-rendering), panoramas the skybox strip."""
     path: Path | None = None
-    """Required by :func:`open_image_store`: the HDF5 file (``hdf5``), the view folder (``views``, ``stitched``) or the skybox root (``skybox``)."""
+    """Required by :func:`open_image_store`: the HDF5 file (``hdf5``), the view folder (``views``,
+    ``stitched``) or the skybox root (``skybox``, ``skybox_render``)."""
     views_path: Path | None = None
     """For ``skybox``: the discrete views (HDF5 file by suffix, else a view folder); optional."""
     skybox_root: Path | None = None
@@ -374,19 +524,43 @@ class ImageStoreConfig:
     ext: str = "jpg"
     """File extension of view folders."""
     channel_order: ChannelOrder = "rgb"
-    """HDF5 only: ``bgr-as-stored`` keeps the BGR order the authors' checkpoint was trained on."""
+    """HDF5 and ``skybox_render`` views: ``bgr-as-stored`` gives the BGR order the authors' checkpoint
+    was trained on."""
+    connectivity: Path | None = None
+    """For ``skybox_render``: the folder of ``{scan}_connectivity.json`` (camera poses); unset, it is
+    ``$TAGAVLM_DATA_DIR/connectivity``."""
+    render_width: int = 640
+    render_height: int = 480
+    render_vfov: float = 60.0
+    """For ``skybox_render``: the camera (pixels, vertical field of view in degrees); the defaults are
+    the R2R tools' MatterSim camera."""
+    render_cache_viewpoints: int = 8
+    """For ``skybox_render``: viewpoints whose cube texture (~19 MB each) and rendered views are kept."""
+    render_device: str = "cpu"
+    """For ``skybox_render``: torch device of the renderer (``cuda`` renders on the GPU)."""
     cache_size: int = 0
     """Decoded images kept in an LRU cache; 0 disables the cache."""
 
     def __post_init__(self) -> None:
-        if self.kind not in ("hdf5", "views", "skybox", "stitched"):
-            raise ValueError(f"kind must be one of hdf5, views, skybox, stitched; got {self.kind!r}")
+        if self.kind not in IMAGE_STORE_KINDS:
+            raise ValueError(f"kind must be one of {', '.join(IMAGE_STORE_KINDS)}; got {self.kind!r}")
         if self.path is not None:
             self.path = Path(self.path)
         if self.views_path is not None:
             self.views_path = Path(self.views_path)
         if self.skybox_root is not None:
             self.skybox_root = Path(self.skybox_root)
+        if self.connectivity is not None:
+            self.connectivity = Path(self.connectivity)
+            if self.kind != "skybox_render":
+                raise ValueError(f"connectivity is only used with kind 'skybox_render' (kind is {self.kind!r})")
+        if self.render_width < 1 or self.render_height < 1:
+            raise ValueError(f"render_width and render_height must be >= 1, "
+                             f"got {self.render_width}x{self.render_height}")
+        if not 0.0 < self.render_vfov < 180.0:
+            raise ValueError(f"render_vfov must be in (0, 180) degrees, got {self.render_vfov}")
+        if self.render_cache_viewpoints < 1:
+            raise ValueError(f"render_cache_viewpoints must be >= 1, got {self.render_cache_viewpoints}")
         if self.channel_order not in ("rgb", "bgr-as-stored"):
             raise ValueError(f"channel_order must be 'rgb' or 'bgr-as-stored', got {self.channel_order!r}")
         if not self.ext.lstrip("."):
@@ -409,6 +583,16 @@ def _open_views(path: Path, cfg: ImageStoreConfig) -> ImageStore:
     return ViewFolderStore(path, ext=cfg.ext)
 
 
+def _render_connectivity(cfg: ImageStoreConfig) -> Path:
+    if cfg.connectivity is not None:
+        return cfg.connectivity
+    data_dir = os.environ.get(DATA_DIR_ENV)
+    if data_dir is None:
+        raise ValueError(f"image_store.connectivity: not set (kind 'skybox_render' needs the camera poses); "
+                         f"set it to the connectivity folder or set {DATA_DIR_ENV}")
+    return Path(data_dir) / "connectivity"
+
+
 def open_image_store(cfg: ImageStoreConfig) -> ImageStore:
     """Build the store ``cfg`` describes (files are checked now, images are read on demand)."""
     if cfg.path is None:
@@ -421,6 +605,11 @@ def open_image_store(cfg: ImageStoreConfig) -> ImageStore:
     elif cfg.kind == "skybox":
         views = _open_views(cfg.views_path, cfg) if cfg.views_path is not None else None
         store = SkyboxPanoramaStore(cfg.path, views=views, faces=cfg.skybox_faces)
+    elif cfg.kind == "skybox_render":
+        store = SkyboxRenderStore(cfg.path, _render_connectivity(cfg), width=cfg.render_width,
+                                  height=cfg.render_height, vfov_deg=cfg.render_vfov, channel_order=cfg.channel_order,
+                                  faces=cfg.skybox_faces, cache_viewpoints=cfg.render_cache_viewpoints,
+                                  device=cfg.render_device)
     else:
         store = StitchedPanoramaStore(_open_views(cfg.path, cfg))
     if cfg.skybox_root is not None:

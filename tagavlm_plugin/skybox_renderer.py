@@ -227,7 +227,8 @@ class CubeTexture:
         arrays = [np.asarray(face) for face in faces]
         for k, face in enumerate(arrays):
             if face.dtype not in (np.uint8, np.float32) or face.ndim != 3:
-                raise ValueError(f"cube face {k} must be a (S, S, C) uint8 or float32 array, got {face.dtype} {face.shape}")
+                raise ValueError(f"cube face {k} must be a (S, S, C) uint8 or float32 array, "
+                                 f"got {face.dtype} {face.shape}")
         size = arrays[0].shape[0]
         for k, face in enumerate(arrays):
             if face.shape[:2] != (size, size):
