@@ -23,6 +23,8 @@ SUBCOMMANDS = (
     "harness_adapters.cli.demo:add_outcomes_command",  # outcomes
     "harness_adapters.cli.train:add_build_sap_command",  # build-sap
     "harness_adapters.cli.train:add_train_command",  # train
+    "harness_adapters.cli.render:add_render_views_command",  # render-views
+    "harness_adapters.cli.render:add_downsize_skybox_command",  # downsize-skybox
 )
 EXIT_USAGE = 2
 """Exit status for a bad config, flag or file (argparse's convention)."""

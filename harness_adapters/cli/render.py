@@ -1,0 +1,414 @@
+"""``tagavlm render-views`` and ``tagavlm downsize-skybox``: MatterSim's images from the Matterport download.
+
+    tagavlm render-views --skyboxes ROOT --data-dir DATA --output OUT [--scans S ...] [--viewpoints VP ...]
+                         [--image-format jpg|png] [--size 640x480] [--vfov 60] [--channel-order rgb|bgr]
+                         [--workers N] [--device cpu|cuda] [--no-progress]
+    tagavlm downsize-skybox --skyboxes ROOT [--scans S ...] [--workers N] [--force] [--no-progress]
+
+``render-views`` renders the 36 discrete views of every viewpoint of the connectivity graphs (all
+scans of ``DATA/connectivity/scans.txt`` unless ``--scans``/``--viewpoints`` narrow it) from
+``ROOT/{scan}/matterport_skybox_images/`` (the ``_skybox_small.jpg`` strips, or the six raw
+``_sami`` faces). ``OUT`` ending in ``.h5``/``.hdf5`` gets the authors' HDF5 layout (one
+``(36, H, W, 3)`` uint8 dataset per ``{scan}_{vp}``); any other ``OUT`` the MapGPT folder layout
+``OUT/{scan}/{vp}/{view}.{ext}``. It is resumable: run the same command again after a kill and it
+finishes the missing viewpoints, ending byte-identical to an uninterrupted run.
+
+``downsize-skybox`` makes ``{vp}_skybox_small.jpg`` from the six ``{vp}_skybox{0..5}_sami.jpg`` faces
+as MatterSim's ``scripts/downsize_skybox.py`` does (area resize to 512 px, faces side by side, JPEG
+quality 95), for every viewpoint whose strip is missing (all with ``--force``).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from tagavlm_plugin.config_utils import ConfigError
+
+HDF5_SUFFIXES = (".h5", ".hdf5")
+IMAGE_FORMATS = ("jpg", "png")
+CHANNEL_ORDERS = ("rgb", "bgr")
+"""``rgb``: true colours. ``bgr``: MatterSim's BGR arrays as stored (the authors' HDF5; their
+checkpoint saw BGR read as RGB)."""
+DEFAULT_SIZE = "640x480"
+DEFAULT_VFOV_DEG = 60.0
+VIEW_JPEG_QUALITY = 95
+"""JPEG quality of exported views (OpenCV's default, which MapGPT's exported views used)."""
+PROGRESS_SUFFIX = ".progress"
+"""HDF5 runs: ``OUT.partial.progress`` lists the finished keys, one a line (the resume record)."""
+PARTIAL_SUFFIX = ".partial"
+"""HDF5 runs write ``OUT.partial`` and rename it to ``OUT`` when every viewpoint is in."""
+CHANNEL_ORDER_ATTR = "channel_order"
+"""File attribute of a rendered HDF5: ``rgb`` or ``bgr`` (the authors' file is ``bgr``)."""
+GIB = 1024 ** 3
+
+
+# ----------------------------------------------------------------------------- shared
+
+
+def _parse_size(text: str) -> tuple[int, int]:
+    try:
+        width, height = (int(part) for part in text.lower().split("x"))
+    except ValueError:
+        raise ConfigError(f"--size: expected WIDTHxHEIGHT such as 640x480, got {text!r}") from None
+    if width < 1 or height < 1:
+        raise ConfigError(f"--size: width and height must be positive, got {text!r}")
+    return width, height
+
+
+def _scans(data_dir: Path, requested: list[str] | None) -> list[str]:
+    from harness_adapters.builtin.connectivity import CONNECTIVITY_SUFFIX, connectivity_dir, read_scan_list
+
+    scans = requested if requested else read_scan_list(data_dir)
+    for scan in scans:
+        path = connectivity_dir(data_dir) / f"{scan}{CONNECTIVITY_SUFFIX}"
+        if not path.is_file():
+            raise FileNotFoundError(f"connectivity file for scan {scan!r} not found: {path}")
+    return scans
+
+
+@dataclass(frozen=True)
+class _Job:
+    scan: str
+    viewpoint: str
+    pose: tuple[float, ...]
+
+    @property
+    def key(self) -> str:
+        return f"{self.scan}_{self.viewpoint}"
+
+
+def _jobs(data_dir: Path, skyboxes: Path, scans: list[str], viewpoints: list[str] | None) -> list[_Job]:
+    """Every (included) viewpoint of ``scans`` (``--viewpoints`` filters), its skybox checked to exist."""
+    from harness_adapters.builtin.connectivity import CONNECTIVITY_SUFFIX, connectivity_dir, read_json_list
+    from tagavlm_plugin.skybox_renderer import detect_skybox_kind
+
+    wanted = set(viewpoints) if viewpoints else None
+    jobs: list[_Job] = []
+    for scan in scans:
+        path = connectivity_dir(data_dir) / f"{scan}{CONNECTIVITY_SUFFIX}"
+        for k, item in enumerate(read_json_list(path, "viewpoints")):
+            if not isinstance(item, dict) or "image_id" not in item or len(item.get("pose", ())) != 16:
+                raise ValueError(f"{path}: viewpoint #{k} has no image_id or no 16-number pose")
+            if not item.get("included", True) or (wanted is not None and item["image_id"] not in wanted):
+                continue
+            jobs.append(_Job(scan, item["image_id"], tuple(float(v) for v in item["pose"])))
+    if wanted is not None:
+        missing = sorted(wanted - {job.viewpoint for job in jobs})
+        if missing:
+            raise ValueError(f"--viewpoints: {missing[0]} is not an included viewpoint of scans {', '.join(scans)}")
+    if not jobs:
+        raise ValueError(f"no viewpoints to render in {connectivity_dir(data_dir)} (scans {', '.join(scans)})")
+    for job in jobs:  # fail now, not hours into the run
+        detect_skybox_kind(skyboxes, job.scan, job.viewpoint)
+    return jobs
+
+
+def _progress(total: int, initial: int, enabled: bool, unit: str, desc: str) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, disable=not enabled, unit=unit, desc=desc, file=sys.stderr)
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+# ----------------------------------------------------------------------------- render-views
+
+
+@dataclass(frozen=True)
+class _RenderSettings:
+    skyboxes: str
+    width: int
+    height: int
+    vfov_deg: float
+    channel_order: str
+    device: str
+    output: str
+    image_format: str | None
+    """``None`` for HDF5 (the worker returns arrays); else the folder layout's extension."""
+    threads: int
+
+
+_WORKER: dict[str, Any] = {}
+"""Per-process renderer, built once by :func:`_init_worker` (also used in-process for ``--workers 1``)."""
+
+
+def _init_worker(settings: _RenderSettings) -> None:
+    import math
+
+    import torch
+
+    from tagavlm_plugin.skybox_renderer import Camera, SkyboxRenderer
+
+    if settings.threads > 0:
+        torch.set_num_threads(settings.threads)
+    camera = Camera(width=settings.width, height=settings.height, vfov=math.radians(settings.vfov_deg))
+    _WORKER["settings"] = settings
+    _WORKER["renderer"] = SkyboxRenderer(camera, device=settings.device)
+
+
+def _render_job(job: _Job) -> np.ndarray:
+    from tagavlm_plugin.skybox_renderer import load_cube_texture
+
+    settings: _RenderSettings = _WORKER["settings"]
+    renderer = _WORKER["renderer"]
+    texture = load_cube_texture(settings.skyboxes, job.scan, job.viewpoint, device=renderer.device)
+    views = renderer.render_discrete(texture, job.pose).cpu().numpy()  # (36, H, W, 3) RGB
+    return np.ascontiguousarray(views[..., ::-1]) if settings.channel_order == "bgr" else views
+
+
+def _view_paths(output: Path, job: _Job, ext: str) -> list[Path]:
+    from tagavlm_plugin.constants import NUM_VIEWS
+
+    folder = output / job.scan / job.viewpoint
+    return [folder / f"{index}.{ext}" for index in range(NUM_VIEWS)]
+
+
+def _encode(image: np.ndarray, ext: str) -> bytes:
+    import io
+
+    from PIL import Image
+
+    buffer = io.BytesIO()
+    if ext == "jpg":
+        Image.fromarray(image, mode="RGB").save(buffer, format="JPEG", quality=VIEW_JPEG_QUALITY)
+    else:
+        Image.fromarray(image, mode="RGB").save(buffer, format="PNG")
+    return buffer.getvalue()
+
+
+def _folder_job(job: _Job) -> str:
+    """Render one viewpoint and write its missing view files (each atomically); returns the key."""
+    settings: _RenderSettings = _WORKER["settings"]
+    paths = _view_paths(Path(settings.output), job, settings.image_format or "jpg")
+    views = _render_job(job)
+    paths[0].parent.mkdir(parents=True, exist_ok=True)
+    for image, path in zip(views, paths):
+        if not path.is_file():
+            _atomic_write_bytes(path, _encode(image, settings.image_format or "jpg"))
+    return job.key
+
+
+def _hdf5_job(job: _Job) -> tuple[str, np.ndarray]:
+    return job.key, _render_job(job)
+
+
+def _map(func: Any, jobs: list[_Job], settings: _RenderSettings, workers: int) -> Iterator[Any]:
+    """``func`` over ``jobs``: in this process for one worker, else a process pool (completion order)."""
+    if workers <= 1:
+        _init_worker(settings)
+        for job in jobs:
+            yield func(job)
+        return
+    import multiprocessing
+
+    context = multiprocessing.get_context("spawn")  # torch is not fork-safe once its threads started
+    with context.Pool(workers, initializer=_init_worker, initargs=(settings,)) as pool:
+        yield from pool.imap_unordered(func, jobs)
+
+
+def _size_line(jobs: list[_Job], width: int, height: int, layout: str) -> str:
+    from tagavlm_plugin.constants import NUM_VIEWS
+
+    images = len(jobs) * NUM_VIEWS
+    raw = images * width * height * 3
+    scans = len({job.scan for job in jobs})
+    line = (f"render-views: {len(jobs):,} viewpoints in {scans} scans x {NUM_VIEWS} views = {images:,} images "
+            f"at {width}x{height}; uncompressed {raw / GIB:,.1f} GiB")
+    if layout == "hdf5":
+        return line + " (the HDF5 file's size)"
+    return line + f" ({layout} files are smaller)"
+
+
+def _run_folder(jobs: list[_Job], settings: _RenderSettings, workers: int, progress: bool) -> int:
+    output, ext = Path(settings.output), settings.image_format or "jpg"
+    todo = [job for job in jobs if not all(path.is_file() for path in _view_paths(output, job, ext))]
+    with _progress(len(jobs), len(jobs) - len(todo), progress, "vp", "render-views") as bar:
+        for _ in _map(_folder_job, todo, settings, workers):
+            bar.update(1)
+    return len(todo)
+
+
+def _create_hdf5_layout(path: Path, jobs: list[_Job], width: int, height: int, channel_order: str) -> None:
+    """All datasets created up front (contiguous, space allocated now, no timestamps), then closed.
+
+    Afterwards only dataset bytes at fixed offsets are written, in any order, so a resumed run
+    overwrites a half-written dataset in place and ends byte-identical to an uninterrupted one.
+    """
+    import h5py
+
+    from tagavlm_plugin.constants import NUM_VIEWS
+
+    tmp = path.with_name(path.name + ".tmp")
+    shape = (NUM_VIEWS, height, width, 3)
+    with h5py.File(tmp, "w") as handle:
+        handle.attrs[CHANNEL_ORDER_ATTR] = channel_order
+        for job in jobs:
+            dcpl = h5py.h5p.create(h5py.h5p.DATASET_CREATE)
+            dcpl.set_alloc_time(h5py.h5d.ALLOC_TIME_EARLY)
+            dcpl.set_fill_time(h5py.h5d.FILL_TIME_NEVER)
+            dcpl.set_obj_track_times(False)
+            space = h5py.h5s.create_simple(shape)
+            h5py.h5d.create(handle.id, job.key.encode(), h5py.h5t.STD_U8LE, space, dcpl=dcpl)
+    os.replace(tmp, path)
+
+
+def _run_hdf5(jobs: list[_Job], settings: _RenderSettings, workers: int, progress: bool) -> int:
+    import h5py
+
+    from tagavlm_plugin.constants import NUM_VIEWS
+
+    output = Path(settings.output)
+    partial = output.with_name(output.name + PARTIAL_SUFFIX)
+    record = partial.with_name(partial.name + PROGRESS_SUFFIX)
+    if not partial.is_file():
+        record.unlink(missing_ok=True)
+        _create_hdf5_layout(partial, jobs, settings.width, settings.height, settings.channel_order)
+    keys = [job.key for job in jobs]
+    with h5py.File(partial, "r") as handle:
+        stored_keys, order = set(handle.keys()), handle.attrs.get(CHANNEL_ORDER_ATTR)
+        shapes = {handle[key].shape for key in stored_keys}
+    if stored_keys != set(keys) or order != settings.channel_order or \
+            shapes != {(NUM_VIEWS, settings.height, settings.width, 3)}:
+        raise ConfigError(f"{partial}: an unfinished run with other viewpoints, size or channel order; "
+                          "rerun it with its own flags or delete it (and its .progress file)")
+    done = set(record.read_text(encoding="utf-8").split()) if record.is_file() else set()
+    todo = [job for job in jobs if job.key not in done]
+    with _progress(len(jobs), len(jobs) - len(todo), progress, "vp", "render-views") as bar, \
+            h5py.File(partial, "r+") as handle, record.open("a", encoding="utf-8") as log:
+        for key, views in _map(_hdf5_job, todo, settings, workers):
+            handle[key].write_direct(views)
+            handle.flush()
+            log.write(key + "\n")
+            log.flush()
+            bar.update(1)
+    os.replace(partial, output)
+    record.unlink(missing_ok=True)
+    return len(todo)
+
+
+def run_render_views(args: argparse.Namespace) -> int:
+    skyboxes, data_dir, output = Path(args.skyboxes), Path(args.data_dir), Path(args.output)
+    if not skyboxes.is_dir():
+        raise FileNotFoundError(f"--skyboxes: folder not found: {skyboxes}")
+    if not (data_dir / "connectivity").is_dir():
+        raise FileNotFoundError(f"--data-dir: {data_dir / 'connectivity'} not found")
+    width, height = _parse_size(args.size)
+    if not 0.0 < args.vfov < 180.0:
+        raise ConfigError(f"--vfov: must be in (0, 180) degrees, got {args.vfov}")
+    if args.workers < 1:
+        raise ConfigError(f"--workers: must be >= 1, got {args.workers}")
+    is_hdf5 = output.suffix.lower() in HDF5_SUFFIXES
+    if is_hdf5 and output.exists():
+        raise ConfigError(f"--output: {output} already exists (a finished run); delete it to render again")
+    if not is_hdf5 and output.exists() and not output.is_dir():
+        raise ConfigError(f"--output: {output} exists and is not a folder")
+    jobs = _jobs(data_dir, skyboxes, _scans(data_dir, args.scans), args.viewpoints)
+    threads = 1 if args.workers > 1 else 0
+    settings = _RenderSettings(str(skyboxes), width, height, float(args.vfov), args.channel_order, args.device,
+                               str(output), None if is_hdf5 else args.image_format, threads)
+    print(_size_line(jobs, width, height, "hdf5" if is_hdf5 else args.image_format), flush=True)
+    if is_hdf5 and args.channel_order == "rgb":
+        print("render-views: writing RGB; the authors' HDF5 (and HDF5ViewStore's reading) is BGR: "
+              "--channel-order bgr writes that", flush=True)
+    rendered = _run_hdf5(jobs, settings, args.workers, args.progress) if is_hdf5 else \
+        _run_folder(jobs, settings, args.workers, args.progress)
+    print(f"render-views: rendered {rendered:,} viewpoints ({len(jobs) - rendered:,} already done) -> {output}")
+    return 0
+
+
+# ----------------------------------------------------------------------------- downsize-skybox
+
+
+def _sami_viewpoints(folder: Path) -> list[str]:
+    from tagavlm_plugin.skybox_renderer import SAMI_TEMPLATE
+
+    first = SAMI_TEMPLATE.format(vp="", k=0)  # "_skybox0_sami.jpg"
+    return sorted(path.name[:-len(first)] for path in folder.glob(f"*{first}"))
+
+
+def _downsize_job(job: tuple[str, str, str]) -> str:
+    from tagavlm_plugin.skybox_renderer import faces_to_strip, load_sami_faces, small_strip_path, write_strip_jpeg
+
+    root, scan, viewpoint = job
+    write_strip_jpeg(faces_to_strip(load_sami_faces(root, scan, viewpoint)), small_strip_path(root, scan, viewpoint))
+    return viewpoint
+
+
+def run_downsize_skybox(args: argparse.Namespace) -> int:
+    from tagavlm_plugin.skybox_renderer import SKYBOX_SUBDIR, sami_face_paths, small_strip_path
+
+    root = Path(args.skyboxes)
+    if not root.is_dir():
+        raise FileNotFoundError(f"--skyboxes: folder not found: {root}")
+    scans = args.scans or sorted(p.name for p in root.iterdir() if (p / SKYBOX_SUBDIR).is_dir())
+    jobs = []
+    for scan in scans:
+        folder = root / scan / SKYBOX_SUBDIR
+        if not folder.is_dir():
+            raise FileNotFoundError(f"--scans: {folder} not found")
+        for viewpoint in _sami_viewpoints(folder):
+            missing = [path for path in sami_face_paths(root, scan, viewpoint) if not path.is_file()]
+            if missing:
+                raise FileNotFoundError(f"skybox face not found: {missing[0]}")
+            if args.force or not small_strip_path(root, scan, viewpoint).is_file():
+                jobs.append((str(root), scan, viewpoint))
+    print(f"downsize-skybox: {len(jobs):,} viewpoints in {len(scans)} scans to write", flush=True)
+    with _progress(len(jobs), 0, args.progress, "vp", "downsize-skybox") as bar:
+        if args.workers <= 1:
+            for job in jobs:
+                _downsize_job(job)
+                bar.update(1)
+        else:
+            import multiprocessing
+
+            with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
+                for _ in pool.imap_unordered(_downsize_job, jobs):
+                    bar.update(1)
+    print(f"downsize-skybox: wrote {len(jobs):,} _skybox_small.jpg strips under {root}")
+    return 0
+
+
+# ----------------------------------------------------------------------------- parsers
+
+
+def add_render_views_command(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("render-views", help="render the 36 discrete views of every viewpoint "
+                                   "from the Matterport skyboxes (HDF5 or MapGPT folders)",
+                                   description=__doc__.split("\n\n")[2] if __doc__ else None)
+    parser.add_argument("--skyboxes", required=True, help="Matterport scans folder ({scan}/matterport_skybox_images/)")
+    parser.add_argument("--data-dir", required=True, help="folder with connectivity/ (poses, viewpoint lists)")
+    parser.add_argument("--output", required=True, help="OUT.h5 (authors' HDF5 layout) or a folder (MapGPT layout)")
+    parser.add_argument("--scans", nargs="+", default=None, help="only these scans (default: scans.txt)")
+    parser.add_argument("--viewpoints", nargs="+", default=None, help="only these viewpoints")
+    parser.add_argument("--image-format", choices=IMAGE_FORMATS, default="jpg", help="folder layout's files")
+    parser.add_argument("--size", default=DEFAULT_SIZE, help="WIDTHxHEIGHT (default 640x480)")
+    parser.add_argument("--vfov", type=float, default=DEFAULT_VFOV_DEG, help="vertical field of view, degrees")
+    parser.add_argument("--channel-order", choices=CHANNEL_ORDERS, default="rgb",
+                        help="rgb (true colours) or bgr (MatterSim's arrays as the authors stored them)")
+    parser.add_argument("--workers", type=int, default=1, help="render processes (default 1)")
+    parser.add_argument("--device", default="cpu", help="torch device of the renderer (cpu, cuda)")
+    parser.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
+    parser.set_defaults(func=run_render_views)
+
+
+def add_downsize_skybox_command(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("downsize-skybox", help="make {vp}_skybox_small.jpg from the six raw "
+                                   "_sami faces, as MatterSim's downsize_skybox.py does",
+                                   description=__doc__.split("\n\n")[3] if __doc__ else None)
+    parser.add_argument("--skyboxes", required=True, help="Matterport scans folder ({scan}/matterport_skybox_images/)")
+    parser.add_argument("--scans", nargs="+", default=None, help="only these scans (default: every scan folder)")
+    parser.add_argument("--workers", type=int, default=1, help="processes (default 1)")
+    parser.add_argument("--force", action="store_true", help="rewrite strips that already exist")
+    parser.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
+    parser.set_defaults(func=run_downsize_skybox)
+
