@@ -10,6 +10,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Callable
 
 import h5py
 import numpy as np
@@ -91,8 +92,9 @@ def _render_views(skyboxes: Path, data: Path, output: Path, *extra: str) -> list
 
 
 def _digests(path: Path) -> dict[str, str]:
+    """SHA-256 of a file (key ``.``) or of every file under a folder (keys relative to it)."""
     files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
-    return {str(f.relative_to(path.parent)): hashlib.sha256(f.read_bytes()).hexdigest() for f in files}
+    return {str(f.relative_to(path)) if f != path else ".": hashlib.sha256(f.read_bytes()).hexdigest() for f in files}
 
 
 def test_folder_layout_holds_the_rendered_views(small_data, tmp_path, capsys) -> None:
@@ -141,11 +143,10 @@ def test_two_workers_write_what_one_does(small_data, tmp_path) -> None:
     one, two = tmp_path / "one", tmp_path / "two"
     assert main(_render_views(skyboxes, data, one)) == 0
     assert main(_render_views(skyboxes, data, two, "--workers", "2")) == 0
-    assert {k.split("/", 1)[1]: v for k, v in _digests(one).items()} == \
-        {k.split("/", 1)[1]: v for k, v in _digests(two).items()}
+    assert _digests(one) == _digests(two)
 
 
-def _killed_run(argv: list[str], done: callable) -> None:
+def _killed_run(argv: list[str], done: Callable[[], bool]) -> None:
     """Start ``tagavlm ARGV`` in a subprocess and SIGKILL it once ``done()`` says work has been written."""
     env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
     proc = subprocess.Popen([sys.executable, "-m", "harness_adapters.cli", *argv], env=env,
@@ -178,9 +179,7 @@ def test_killed_run_resumes_byte_identical(tmp_path, layout) -> None:
         finished = [d for d in (resumed / SCAN).iterdir() if len(list(d.glob("*.jpg"))) == 36]
         assert len(finished) < KILL_VIEWPOINTS
     assert main(argv(resumed)) == 0
-    ref_digests, res_digests = _digests(reference), _digests(resumed)
-    strip = (lambda d: {k.split("/", 1)[-1] if "/" in k else "file": v for k, v in d.items()})
-    assert strip(res_digests) == strip(ref_digests), "the resumed run must end byte-identical"
+    assert _digests(resumed) == _digests(reference), "the resumed run must end byte-identical"
     assert not [p for p in tmp_path.rglob("*.tmp")]
 
 
