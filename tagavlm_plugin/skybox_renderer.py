@@ -237,13 +237,13 @@ class CubeTexture:
 
     @classmethod
     def _from_face_stack(cls, faces: np.ndarray, device: str | torch.device) -> "CubeTexture":
-        tensor = torch.from_numpy(np.ascontiguousarray(faces)).to(device)  # (6, S, S, 3) uint8
-        tensor = tensor.permute(0, 3, 1, 2).float()  # (6, C, S, S)
-        padded = F.pad(tensor, (ATLAS_PAD,) * 4, mode="replicate")  # (6, C, S+2, S+2)
+        # Pad and reorder in the source dtype (uint8: a quarter of the bytes), convert to float once.
+        pad = ((0, 0), (ATLAS_PAD, ATLAS_PAD), (ATLAS_PAD, ATLAS_PAD), (0, 0))
+        padded = np.pad(faces, pad, mode="edge")  # (6, S+2, S+2, C), edge replication = CLAMP_TO_EDGE
         size, channels = faces.shape[1], faces.shape[-1]
-        atlas = padded.permute(1, 0, 2, 3).reshape(1, channels, NUM_FACES * (size + 2 * ATLAS_PAD),
-                                                   size + 2 * ATLAS_PAD)
-        return cls(atlas.contiguous(), size)
+        rows = np.ascontiguousarray(padded.transpose(3, 0, 1, 2)).reshape(1, channels, -1, size + 2 * ATLAS_PAD)
+        atlas = torch.from_numpy(rows).to(device).float()  # (1, C, 6·(S+2), S+2)
+        return cls(atlas, size)
 
     @property
     def device(self) -> torch.device:
