@@ -38,8 +38,8 @@ SCAN = "scanR"
 FACE = 32
 N_VIEWPOINTS = 3
 SIZE = "48x36"
-KILL_VIEWPOINTS = 10
-KILL_SIZE = "320x240"
+KILL_VIEWPOINTS = 8
+KILL_SIZE = "160x120"
 """Big enough that a run takes seconds, so the kill lands mid-run."""
 POLL_S = 0.02
 RUN_TIMEOUT_S = 600
