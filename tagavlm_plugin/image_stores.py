@@ -381,6 +381,16 @@ class SkyboxRenderStore(ImageStore):
         with self._lock:
             self._entries.clear()
 
+    def __getstate__(self) -> dict:
+        """Pickled (e.g. into DataLoader workers) without its lock and cached textures."""
+        state = self.__dict__.copy()
+        state["_lock"], state["_entries"] = None, OrderedDict()
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._lock = threading.RLock()
+
 
 @dataclass
 class _RenderedViewpoint:

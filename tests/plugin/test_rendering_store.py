@@ -136,3 +136,12 @@ def test_missing_inputs_name_the_file(scans, monkeypatch) -> None:
     assert open_image_store(ImageStoreConfig(kind="skybox_render", path=root)).connectivity == conn
     with pytest.raises(ValueError, match="connectivity is only used"):
         ImageStoreConfig(kind="views", path=root, connectivity=conn)
+
+
+def test_store_pickles_without_its_cache(scans) -> None:
+    import pickle
+
+    store = _store(scans)
+    first = np.asarray(store.view(SCAN, "vp_small", 3))
+    copy = pickle.loads(pickle.dumps(store))
+    assert copy.cached_viewpoints == [] and np.array_equal(np.asarray(copy.view(SCAN, "vp_small", 3)), first)
