@@ -46,6 +46,7 @@ PARTIAL_SUFFIX = ".partial"
 CHANNEL_ORDER_ATTR = "channel_order"
 """File attribute of a rendered HDF5: ``rgb`` or ``bgr`` (the authors' file is ``bgr``)."""
 GIB = 1024 ** 3
+MIB = 1024 ** 2
 
 
 # ----------------------------------------------------------------------------- shared
@@ -222,8 +223,9 @@ def _size_line(jobs: list[_Job], width: int, height: int, layout: str) -> str:
     images = len(jobs) * NUM_VIEWS
     raw = images * width * height * 3
     scans = len({job.scan for job in jobs})
+    size = f"{raw / GIB:,.1f} GiB" if raw >= GIB else f"{raw / MIB:,.1f} MiB"
     line = (f"render-views: {len(jobs):,} viewpoints in {scans} scans x {NUM_VIEWS} views = {images:,} images "
-            f"at {width}x{height}; uncompressed {raw / GIB:,.1f} GiB")
+            f"at {width}x{height}; uncompressed {size}")
     if layout == "hdf5":
         return line + " (the HDF5 file's size)"
     return line + f" ({layout} files are smaller)"
