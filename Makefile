@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 STAMP := $(VENV)/.installed
 
-.PHONY: test demo install bench clean
+.PHONY: test demo install bench bench-quick clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -29,6 +29,10 @@ bench: $(STAMP)
 	$(PY) benchmarks/harness.py
 	$(PY) benchmarks/star_attention.py
 	$(PY) benchmarks/agent_step.py
+
+# Every benchmark in its --quick mode (tiny sizes, the same code paths; tests/test_benchmarks.py runs them too).
+bench-quick: $(STAMP)
+	@for script in benchmarks/*.py; do echo "== $$script --quick"; $(PY) $$script --quick || exit 1; done
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -2,6 +2,7 @@
 scoring vs. free generation (prints numbers, asserts nothing).
 
     .venv/bin/python benchmarks/agent_step.py [--episodes 6] [--steps 10] [--threads 1] [--device cpu]
+    .venv/bin/python benchmarks/agent_step.py --quick    # 1 episode, 2 decisions, 1 replay: the code paths (CI)
 
 Set-up: a small synthetic house world (rendered images, written to a temporary folder), a tiny
 random TagaVLM (``presets.tiny_config``) and a tiny tokenizer trained on the prompts. An untrained
@@ -17,7 +18,8 @@ counts), so the rows differ only in how a decision is computed:
   node image re-encoded at every step.
 
 Latency is wall time of ``act()`` per decision (batch 1), including image loading and
-preprocessing; variants are replayed round-robin ``--repeats`` times. The tiny model's language part is small, so the vision share (what the cache saves)
+preprocessing; variants are replayed round-robin ``--repeats`` times. The tiny model's language
+part is small, so the vision share (what the cache saves)
 is larger here than for the 0.5B/7B models, whose LLM dominates at long prompts.
 """
 from __future__ import annotations
@@ -55,6 +57,8 @@ STOP_PENALTY = 40.0
 """Logit removed from stop's first distinguishing token while recording, so episodes go on."""
 MAX_PROMPT_NODES = 40
 """Largest node index the tokenizer's training text spells (answers up to ``<node>40</node>``)."""
+QUICK = {"episodes": 1, "steps": 2, "repeats": 1}
+"""``--quick``: every variant replayed once on one short episode."""
 
 
 class _Recorder(NavAgent):
@@ -137,11 +141,16 @@ def main(argv: list[str] | None = None) -> int:
                         help="vision input side (e.g. 384 with --patch-size 14: the real 27x27 patch grid "
                              "on the tiny widths); default the tiny 56 px")
     parser.add_argument("--patch-size", type=int, default=None)
+    parser.add_argument("--quick", action="store_true", help="tiny run (seconds): " + ", ".join(
+        f"--{key} {value}" for key, value in QUICK.items()) + ", the smallest world")
     args = parser.parse_args(argv)
+    if args.quick:
+        vars(args).update(QUICK)
+    houses = {"seen_houses": 1, "unseen_houses": 1} if args.quick else {"seen_houses": 1, "unseen_houses": 2}
     torch.set_num_threads(args.threads)
 
     with tempfile.TemporaryDirectory() as tmp:
-        world = generate_world(Path(tmp) / "world", WorldConfig(seen_houses=1, unseen_houses=2, train_paths_per_house=1,
+        world = generate_world(Path(tmp) / "world", WorldConfig(**houses, train_paths_per_house=1,
                                                                 val_paths_per_house=max(1, (args.episodes + 5) // 6)))
         store = open_image_store(world.image_store_config())
         texts = [default_system_prompt(PromptConfig()),

@@ -3,6 +3,7 @@ with every core) vs. at the same time (one process each, ``cores // 2`` threads)
 of ``harness_adapters.demo.pipeline.train_variants`` (``train.parallel``). Prints numbers, asserts nothing.
 
     .venv/bin/python benchmarks/demo_training.py [--steps 60] [--houses 6] [--repeats 1]
+    .venv/bin/python benchmarks/demo_training.py --quick    # 2 steps on 1 house: both modes' code paths (CI)
 
 Set-up: a small synthetic world (``--houses`` training houses, rendered into a temporary cache),
 the demo preset's model and batch, ``--steps`` optimizer steps per variant, ``--retrain`` so every
@@ -32,13 +33,20 @@ from harness_adapters.demo.pipeline import (  # noqa: E402
     usable_cores,
 )
 
+QUICK = {"steps": 2, "houses": 1, "repeats": 1}
+"""``--quick``: both modes once, two steps each, on the smallest world."""
+
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--steps", type=int, default=60, help="optimizer steps per variant")
     parser.add_argument("--houses", type=int, default=6, help="training houses of the world")
     parser.add_argument("--repeats", type=int, default=1, help="rounds of (one after the other, at once)")
+    parser.add_argument("--quick", action="store_true", help="tiny run (seconds): " + ", ".join(
+        f"--{key} {value}" for key, value in QUICK.items()))
     args = parser.parse_args(argv)
+    if args.quick:
+        vars(args).update(QUICK)
     cores = usable_cores()
     if cores < 2:
         print("one usable core: the parallel mode would train in turn, nothing to compare")

@@ -3,7 +3,7 @@
 Run from the repository root::
 
     .venv/bin/python benchmarks/star_attention.py            # full grid, about 3 minutes on 2 CPU cores
-    .venv/bin/python benchmarks/star_attention.py --quick    # L=1024 only, a smoke run
+    .venv/bin/python benchmarks/star_attention.py --quick    # L=128, H=2, one run per cell: seconds (CI)
 
 One attention call of one layer, batch 1, fp32, causal, head_dim 64, K=32 nodes whose image blocks
 cover 80% of the sequence; L in {1024, 2048, 4096}, H in {8, 14} (MHA), forward (no_grad) and
@@ -39,16 +39,20 @@ from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from transformers.integrations.sdpa_attention import sdpa_attention_forward  # noqa: E402
+
 from tagavlm_plugin.star_attention import (  # noqa: E402
     TEXT_NODE,
     StarProjection,
     materialise_star_bias,
     star_sdpa_attention_forward,
 )
-from transformers.integrations.sdpa_attention import sdpa_attention_forward  # noqa: E402
 
 SEQUENCE_LENGTHS = (1024, 2048, 4096)
 HEAD_COUNTS = (8, 14)
+QUICK_LENGTHS = (128,)
+QUICK_HEAD_COUNTS = (2,)
+"""``--quick``: one tiny cell per pass, so CI exercises every method, the memory replay and the table."""
 NUM_NODES = 32
 HEAD_DIM = 64
 VISUAL_FRACTION = 0.8
@@ -81,7 +85,8 @@ class Inputs:
     node_distances: torch.Tensor
 
     def nbytes(self) -> int:
-        return sum(t.numel() * t.element_size() for t in (self.query, self.key, self.value, self.node_index, self.node_distances))
+        tensors = (self.query, self.key, self.value, self.node_index, self.node_distances)
+        return sum(t.numel() * t.element_size() for t in tensors)
 
 
 def make_inputs(length: int, num_heads: int, requires_grad: bool) -> Inputs:
@@ -177,13 +182,16 @@ def measure_cell(length: int, num_heads: int, backward: bool, min_repeats: int, 
     return {name: Result(min(times[name]), baseline + added[name], added[name], rounds) for name in METHODS}
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--repeats", type=int, default=2, help="least timed runs per method and cell (minimum reported)")
+    parser.add_argument("--repeats", type=int, default=2,
+                        help="least timed runs per method and cell (minimum reported)")
     parser.add_argument("--budget", type=float, default=8.0, help="seconds per cell after which no new round starts")
-    parser.add_argument("--quick", action="store_true", help="only L=1024")
-    args = parser.parse_args()
-    lengths = SEQUENCE_LENGTHS[:1] if args.quick else SEQUENCE_LENGTHS
+    parser.add_argument("--quick", action="store_true", help="tiny sizes, one timed run per cell (seconds)")
+    args = parser.parse_args(argv)
+    lengths = QUICK_LENGTHS if args.quick else SEQUENCE_LENGTHS
+    head_counts = QUICK_HEAD_COUNTS if args.quick else HEAD_COUNTS
+    min_repeats, budget = (1, 0.0) if args.quick else (args.repeats, args.budget)
     print(
         f"torch {torch.__version__}, {torch.get_num_threads()} threads on {os.cpu_count()} CPUs, fp32, batch 1, "
         f"head_dim {HEAD_DIM}, K={NUM_NODES}; load average {os.getloadavg()[0]:.1f} (1 min)"
@@ -197,9 +205,9 @@ def main() -> None:
     verdicts = []
     started = time.perf_counter()
     for length in lengths:
-        for num_heads in HEAD_COUNTS:
+        for num_heads in head_counts:
             for backward in (False, True):
-                results = measure_cell(length, num_heads, backward, args.repeats, args.budget)
+                results = measure_cell(length, num_heads, backward, min_repeats, budget)
                 plain, materialised, fast = (results[name] for name in METHODS)
                 time_ratio = fast.seconds / plain.seconds
                 speedup = materialised.seconds / fast.seconds
@@ -209,7 +217,8 @@ def main() -> None:
                     f"| {length} | {num_heads} | {'fwd+bwd' if backward else 'fwd'} "
                     f"| {plain.seconds * 1e3:.0f} | {materialised.seconds * 1e3:.0f} | {fast.seconds * 1e3:.0f} "
                     f"| {time_ratio:.2f}x | {speedup:.1f}x "
-                    f"| {plain.peak_bytes / MIB:.0f} | {materialised.peak_bytes / MIB:.0f} | {fast.peak_bytes / MIB:.0f} "
+                    f"| {plain.peak_bytes / MIB:.0f} | {materialised.peak_bytes / MIB:.0f} "
+                    f"| {fast.peak_bytes / MIB:.0f} "
                     f"| {memory_ratio:.2f}x | {added_ratio:.2f}x | {plain.rounds} |",
                     flush=True,
                 )
@@ -217,7 +226,8 @@ def main() -> None:
                     verdicts.append(
                         f"L={length} H={num_heads} {'fwd+bwd' if backward else 'fwd'}: "
                         f"time {time_ratio:.2f}x plain ({'met' if time_ratio <= TARGET_TIME_RATIO else 'MISSED'}), "
-                        f"peak {memory_ratio:.2f}x plain ({'met' if memory_ratio <= TARGET_MEMORY_RATIO else 'MISSED'}), "
+                        f"peak {memory_ratio:.2f}x plain "
+                        f"({'met' if memory_ratio <= TARGET_MEMORY_RATIO else 'MISSED'}), "
                         f"{speedup:.1f}x faster than materialised "
                         f"({'met' if speedup >= TARGET_SPEEDUP_VS_MATERIALISED else 'MISSED'})"
                     )
