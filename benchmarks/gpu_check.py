@@ -6,6 +6,8 @@ stops it at 9 minutes whatever happens, leaving room for a rerun)::
 
     pip install -q -e . && timeout 540 python benchmarks/gpu_check.py --out gpu_check.json
 
+(offline, with the dependencies present: ``pip install -q --no-deps --no-build-isolation -e .``)
+
     python benchmarks/gpu_check.py --cpu-smoke     # tiny shapes on CPU, every code path, seconds (CI)
 
 Nothing is downloaded: the model is TagaVLM-0.5B's real architecture (SigLIP so400m-patch14-384 with
@@ -52,6 +54,7 @@ import argparse
 import json
 import os
 import platform
+import signal
 import statistics
 import subprocess
 import sys
@@ -108,8 +111,11 @@ SDPA_OPS = {
 }
 """Profiler op name of each SDPA backend: the one recorded in a call is the kernel that ran."""
 TARGET_STAR_VS_PLAIN = 1.3
-TARGET_DECISIONS_PER_S = 55.0
-"""16,443 val_unseen decisions (2,349 instructions x ~7) in 5 minutes."""
+VAL_UNSEEN_DECISIONS = 16_443
+"""R2R val_unseen: 2,349 instructions x ~7 decisions."""
+TARGET_VAL_UNSEEN_S = 300.0
+"""Issue 19's goal: full val_unseen with the 0.5B model in 5 minutes at batch 8."""
+TARGET_DECISIONS_PER_S = VAL_UNSEEN_DECISIONS / TARGET_VAL_UNSEEN_S
 README_05B_DDP_GB = 10.0
 """The README's computed per-GPU memory of 0.5B training (DDP, 2 samples of L = 4,300, checkpointing)."""
 TRAINABLE_BYTES = 16
@@ -289,7 +295,7 @@ class _AttentionCase:
         return forward(layer, q, k, v, None, scaling=self.scaling, **self.star)[0]
 
     def run(self, method: str, backward: bool) -> Callable[[], Any]:
-        """A closure doing one pass; with ``backward`` it leaves the gradients in ``self.grads``."""
+        """A closure doing one pass: the output (no grad), or with ``backward`` the q/k/v gradients."""
         if not backward:
             def forward() -> torch.Tensor:
                 with torch.no_grad():
@@ -366,10 +372,12 @@ def section_attention(scale: Scale, recorder: _Recorder, assets: dict) -> None:
                                 error = _max_error(result, reference[1] if backward else reference[0])
                                 milliseconds = _time_ms(run, device, scale.timed_runs)
                                 del result
-                            except torch.OutOfMemoryError as exc:
+                            except RuntimeError as exc:  # out of memory, or a kernel refusing the shape
+                                message = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
                                 recorder.write({**cell, "pass": "fwd+bwd" if backward else "fwd", "method": method,
-                                                "error": f"out of memory: {str(exc).splitlines()[0]}"})
-                                torch.cuda.empty_cache()
+                                                "error": f"{type(exc).__name__}: {message}"})
+                                if device.type == "cuda":
+                                    torch.cuda.empty_cache()
                                 continue
                             recorder.write({**cell, "pass": "fwd+bwd" if backward else "fwd", "method": method,
                                             "ms": milliseconds, "peak_added_mib": peak, "max_abs_err": error,
@@ -491,7 +499,7 @@ def section_agent(scale: Scale, recorder: _Recorder, assets: dict) -> None:
                         "vision_s": agent.stats.vision_seconds, "longest_prompt_tokens": probe.longest(),
                         "peak_mib": _peak_mib(device), "peak_added_mib": _peak_mib(device, base),
                         "dtype": dtype, "parameters": parameters, "model": scale.model_label,
-                        "val_unseen_estimate_s": 16_443 / (decisions / seconds)})
+                        "val_unseen_estimate_s": VAL_UNSEEN_DECISIONS / (decisions / seconds)})
     handle.remove()
     probe.handle.remove()
 
@@ -617,12 +625,16 @@ def _run_section(name: str, scale: Scale, assets_file: Path, folder: Path) -> di
     for key in ("ACCELERATE_USE_FSDP", "ACCELERATE_USE_DEEPSPEED"):  # the recipe's config decides the engine
         env.pop(key, None)
     started = time.perf_counter()
-    try:
-        done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=timeout, cwd=REPO_ROOT)
-        status, returncode, stderr = ("ok" if done.returncode == 0 else "failed"), done.returncode, done.stderr
-    except subprocess.TimeoutExpired as exc:
-        status, returncode = "timeout", None
-        stderr = exc.stderr.decode(errors="replace") if isinstance(exc.stderr, bytes) else (exc.stderr or "")
+    # A session of its own, so a timeout kills torchrun's worker too (it would keep the GPU otherwise).
+    with subprocess.Popen(command, env=env, cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                          start_new_session=True) as process:
+        try:
+            _, stderr = process.communicate(timeout=timeout)
+            status, returncode = ("ok" if process.returncode == 0 else "failed"), process.returncode
+        except subprocess.TimeoutExpired:
+            os.killpg(process.pid, signal.SIGKILL)
+            _, stderr = process.communicate()
+            status, returncode = "timeout", None
     rows = [json.loads(line) for line in records.read_text().splitlines()] if records.exists() else []
     outcome = {"status": status, "returncode": returncode, "seconds": time.perf_counter() - started,
                "timeout_s": timeout, "records": rows}
@@ -694,6 +706,41 @@ def table_rows(report: dict) -> list[list[str]]:
     return rows
 
 
+def verdicts(report: dict) -> list[str]:
+    """Issue 19's targets read against the measured rows (at the longest L, bf16; the largest agent batch)."""
+    sections = report["sections"]
+    attention = [r for r in sections.get("attention", {}).get("records", []) if r["kind"] == "attention"]
+    longest = max((r["length"] for r in attention), default=None)
+    plain = {(r["layout"], r["nodes"], r["pass"]): r.get("ms") for r in attention
+             if r["method"] == "plain" and r["length"] == longest and r["dtype"] == "bf16"}
+    out = []
+    for r in attention:
+        if r["method"] != "star_sdpa" or r["length"] != longest or r["dtype"] != "bf16":
+            continue
+        base = plain.get((r["layout"], r["nodes"], r["pass"]))
+        if not (r.get("ms") and base):
+            out.append(f"star_sdpa {r['layout']} K={r['nodes']} L={longest} bf16 {r['pass']}: not measured "
+                       f"({r.get('error', '')})")
+            continue
+        ratio = r["ms"] / base
+        fused = r["backend"] not in ("math", "no sdpa")
+        met = "met" if ratio <= TARGET_STAR_VS_PLAIN and fused else "MISSED"
+        out.append(f"star_sdpa {r['layout']} K={r['nodes']} L={longest} bf16 {r['pass']}: {ratio:.2f}x plain "
+                   f"on {r['backend']} (target <= {TARGET_STAR_VS_PLAIN}x on a fused kernel: {met})")
+    agent = sections.get("agent", {}).get("records", [])
+    if agent:
+        r = max(agent, key=lambda record: record["batch"])
+        met = "met" if r["decisions_per_s"] >= TARGET_DECISIONS_PER_S else "MISSED"
+        out.append(f"agent batch {r['batch']}: {r['decisions_per_s']:.1f} decisions/s, val_unseen ~"
+                   f"{r['val_unseen_estimate_s']:.0f} s (target <= {TARGET_VAL_UNSEEN_S:.0f} s: {met})")
+    for name in ("train", "fsdp"):
+        for r in sections.get(name, {}).get("records", []):
+            if r["peak_mib"] is not None:
+                out.append(f"{name}: peak {r['peak_mib']:.0f} MiB = {r['peak_mib'] / r['computed_mib']:.2f}x the "
+                           f"README formula at L = {r['longest_sequence']} ({r['computed_mib']:.0f} MiB)")
+    return out
+
+
 def print_table(report: dict) -> None:
     header = ["section", "case", "dtype", "pass", "ms", "vs plain", "peak MiB", "max abs err", "backend / note"]
     machine = report["machine"]
@@ -702,8 +749,8 @@ def print_table(report: dict) -> None:
     print("|" + "---|" * len(header))
     for row in table_rows(report):
         print("| " + " | ".join(row) + " |")
-    print(f"targets: star_sdpa <= {TARGET_STAR_VS_PLAIN}x plain at L=4096 bf16 on a fused kernel; "
-          f">= {TARGET_DECISIONS_PER_S:.0f} decisions/s at batch 8 (val_unseen in 5 minutes)")
+    for line in report.get("verdicts", []):
+        print("target:", line)
 
 
 def _worker(args: argparse.Namespace, scale: Scale) -> int:
@@ -746,6 +793,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"({len(outcome['records'])} records)", file=sys.stderr, flush=True)
             args.out.write_text(json.dumps(report, indent=1, default=str))
     report["total_s"] = time.perf_counter() - started
+    report["verdicts"] = verdicts(report)
     args.out.write_text(json.dumps(report, indent=1, default=str))
     print_table(report)
     print(f"JSON: {args.out}")

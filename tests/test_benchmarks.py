@@ -121,3 +121,22 @@ def test_computed_memory_is_the_readme_formula_for_the_real_05b_shapes():
     apply_trainable(model, DEFAULT_TRAINABLE)
     computed_gb = gpu_check._computed_memory_mib(model, batch=2, length=4300) * gpu_check.MIB / 1e9
     assert computed_gb == pytest.approx(sum(README_05B_DDP_GB), rel=0.02)
+
+
+def test_star_target_is_missed_on_the_math_kernel_or_above_the_ratio():
+    gpu_check = _gpu_check()
+
+    def cell(method: str, nodes: int, ms: float, backend: str) -> dict:
+        return {"kind": "attention", "layout": "qwen2-0.5b", "nodes": nodes, "length": 4096, "dtype": "bf16",
+                "pass": "fwd", "method": method, "ms": ms, "backend": backend}
+
+    records = [cell("plain", 8, 1.0, "flash"), cell("star_sdpa", 8, 1.2, "flash"),
+               cell("plain", 20, 1.0, "flash"), cell("star_sdpa", 20, 1.2, "math"),
+               cell("plain", 43, 1.0, "flash"), cell("star_sdpa", 43, 1.5, "efficient")]
+    report = {"machine": {"scale": "full", "device": "test", "torch": torch.__version__},
+              "sections": {"attention": {"status": "ok", "seconds": 1.0, "records": records},
+                           "agent": {"status": "timeout", "seconds": 90.0, "records": [], "error_tail": "killed\n"}}}
+    lines = gpu_check.verdicts(report)
+    assert [line.endswith("met)") for line in lines] == [True, False, False], lines
+    rows = gpu_check.table_rows(report)
+    assert len(rows) == len(records) + 1 and rows[-1][:2] == ["agent", "section timeout after 90 s"]
