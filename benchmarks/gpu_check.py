@@ -9,6 +9,7 @@ stops it at 9 minutes whatever happens, leaving room for a rerun)::
 (offline, with the dependencies present: ``pip install -q --no-deps --no-build-isolation -e .``)
 
     python benchmarks/gpu_check.py --cpu-smoke     # tiny shapes on CPU, every code path, seconds (CI)
+    python benchmarks/gpu_check.py --sections train fsdp --out gpu_check_train.json   # rerun some sections
 
 Nothing is downloaded: the model is TagaVLM-0.5B's real architecture (SigLIP so400m-patch14-384 with
 its last layer dropped, the 2-layer projector, Qwen2-0.5B: 24 layers, 14 heads of 64, 2 KV heads,
@@ -60,6 +61,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -99,6 +101,8 @@ STAR_WEIGHT_STD = 0.5
 METHODS = ("plain", "star_sdpa", "star_eager")
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
 MIB = 2**20
+REASON_CHARS = 300
+"""Longest refusal reason kept per SDPA backend."""
 STOP_PENALTY = 40.0
 """Logit removed from stop's first distinguishing token in the agent section, so episodes go on."""
 SDPA_OPS = {
@@ -334,12 +338,16 @@ def _backend_support(case: _AttentionCase, method: str) -> dict[str, str]:
     support = {}
     for backend in (SDPBackend.FLASH_ATTENTION, SDPBackend.EFFICIENT_ATTENTION, SDPBackend.CUDNN_ATTENTION,
                     SDPBackend.MATH):
-        try:
-            with sdpa_kernel([backend]):
-                case.run(method, backward=True)()
-            support[backend.name.lower()] = "ok"
-        except RuntimeError as exc:
-            support[backend.name.lower()] = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else "refused"
+        with warnings.catch_warnings(record=True) as caught:  # PyTorch warns why a backend refuses, then raises
+            warnings.simplefilter("always")
+            try:
+                with sdpa_kernel([backend]):
+                    case.run(method, backward=True)()
+                support[backend.name.lower()] = "ok"
+            except RuntimeError as exc:
+                reasons = [str(w.message).strip().splitlines()[0] for w in caught if str(w.message).strip()]
+                first = (str(exc).strip().splitlines() or ["refused"])[0]
+                support[backend.name.lower()] = "; ".join(reasons or [first])[:REASON_CHARS]
     return support
 
 
