@@ -234,11 +234,14 @@ def draw_episode_map(episode: EpisodeMap, dpi: int = DEFAULT_DPI) -> "Figure":
                             linestyle="--" if hop.backtrack else "-", shrinkA=3, shrinkB=3),
         )
 
+    # A split without ground truth (test) gives only the start: there is no goal to draw.
+    has_goal = len(episode.gt_path) > 1
     start, goal = xy[episode.gt_path[0]], xy[episode.gt_path[-1]]
     stop = xy[flatten_path(episode.agent_path)[-1]]
-    ax.add_patch(plt.Circle(goal, SUCCESS_RADIUS_M, fill=False, ls=":", lw=1.2, color=COLOURS["goal"], zorder=4))
     ax.scatter(*start, marker="s", s=90, color=COLOURS["start"], zorder=6)
-    ax.scatter(*goal, marker="*", s=260, color=COLOURS["goal"], edgecolors="black", linewidths=0.6, zorder=6)
+    if has_goal:
+        ax.add_patch(plt.Circle(goal, SUCCESS_RADIUS_M, fill=False, ls=":", lw=1.2, color=COLOURS["goal"], zorder=4))
+        ax.scatter(*goal, marker="*", s=260, color=COLOURS["goal"], edgecolors="black", linewidths=0.6, zorder=6)
     ax.scatter(*stop, marker="X", s=110, color=COLOURS["stop"], edgecolors="white", linewidths=0.8, zorder=7)
 
     legend = [
@@ -250,14 +253,17 @@ def draw_episode_map(episode: EpisodeMap, dpi: int = DEFAULT_DPI) -> "Figure":
                label=f"goal ({SUCCESS_RADIUS_M:g} m circle)"),
         Line2D([], [], color=COLOURS["stop"], marker="X", ms=9, ls="", label="agent stop"),
     ]
+    if not has_goal:
+        legend = [h for h in legend if h.get_label() not in ("ground truth", f"goal ({SUCCESS_RADIUS_M:g} m circle)")]
     backtracks = sum(h.backtrack for h in hops)
     if backtracks:  # only when present, so a red mark always means the agent went back
         legend.insert(3, Line2D([], [], color=COLOURS["backtrack"], lw=1.8, ls="--",
                                 label=f"backtracking ({backtracks} hop{'s' if backtracks > 1 else ''})"))
     ax.legend(handles=legend, loc="best", fontsize=7, framealpha=0.85)
 
-    xs = [p[0] for p in xy.values()] + [goal[0] - SUCCESS_RADIUS_M, goal[0] + SUCCESS_RADIUS_M]
-    ys = [p[1] for p in xy.values()] + [goal[1] - SUCCESS_RADIUS_M, goal[1] + SUCCESS_RADIUS_M]
+    radius = SUCCESS_RADIUS_M if has_goal else 0.0
+    xs = [p[0] for p in xy.values()] + [goal[0] - radius, goal[0] + radius]
+    ys = [p[1] for p in xy.values()] + [goal[1] - radius, goal[1] + radius]
     ax.set_xlim(min(xs) - MAP_MARGIN_M, max(xs) + MAP_MARGIN_M)
     ax.set_ylim(min(ys) - MAP_MARGIN_M, max(ys) + MAP_MARGIN_M)
     ax.set_aspect("equal", adjustable="box")

@@ -41,7 +41,10 @@ class ShortestAgent(NavAgent):
             if obs["viewpoint"] == goal:
                 actions.append(Action.stop_here())
             else:
-                path = self.shortest_paths[obs["scan"]][obs["viewpoint"]][goal]
+                path = self.shortest_paths[obs["scan"]][obs["viewpoint"]].get(goal)
+                if path is None:
+                    raise ValueError(f"episode {obs['instr_id']}: the goal {goal} is not reachable from "
+                                     f"{obs['viewpoint']} on the navigation graph of scan {obs['scan']}")
                 actions.append(Action.move(path[1:2]))
         return actions
 

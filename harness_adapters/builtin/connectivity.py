@@ -10,6 +10,15 @@ same so that shortest paths (networkx Dijkstra, same tie-breaking) and distances
 Positions used for angles (candidate headings, ``navigableLocations``) are float32, because
 MatterSim stores viewpoint positions as ``float`` and computes its relative angles from them.
 
+DUET's ``load_nav_graphs`` reads only row ``i`` of ``unobstructed`` when it adds the edges of
+viewpoint ``i`` to an undirected graph, so an asymmetric matrix gives an edge when *either* side is
+open. We keep that (results must match DUET's) and warn once per scan file with the count of
+one-sided pairs (:class:`AsymmetricConnectivityWarning`); the 90 Matterport3D scans are symmetric.
+
+Scan and viewpoint ids become file paths (``{scan}_connectivity.json``, image stores), so only ids
+of the form ``[A-Za-z0-9_-]+`` are accepted (:func:`is_safe_id`; every real id is one): a crafted
+``../../x`` in ``scans.txt`` or an annotation cannot make the harness read outside the data dir.
+
 All-pairs shortest paths are expensive for the big scans (up to ~350 viewpoints), so they are
 computed lazily per scan on first access and cached on the :class:`ScanGraph`.
 """
@@ -17,6 +26,8 @@ from __future__ import annotations
 
 import json
 import math
+import re
+import warnings
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -32,6 +43,26 @@ SCANS_FILENAME = "scans.txt"
 POSE_LEN = 16
 """A pose is a row-major 4x4 matrix; the translation sits at flat indices 3, 7, 11."""
 POSE_TRANSLATION = (3, 7, 11)
+SAFE_ID = re.compile(r"[A-Za-z0-9_-]+")
+"""Scan, viewpoint and path ids: they are used to build file paths."""
+_WARNED_ASYMMETRIC: set[Path] = set()
+
+
+class AsymmetricConnectivityWarning(UserWarning):
+    """A connectivity file's ``unobstructed`` matrix is not symmetric (edges follow DUET: either side)."""
+
+
+def is_safe_id(value: object) -> bool:
+    """True for a string of letters, digits, ``_`` and ``-`` (safe to put in a file name)."""
+    return isinstance(value, str) and SAFE_ID.fullmatch(value) is not None
+
+
+def check_scan_id(scan: object, source: str | Path) -> str:
+    """``scan`` when it is a safe id, else ValueError naming ``source`` (where the id came from)."""
+    if not is_safe_id(scan):
+        raise ValueError(f"{source}: scan id {scan!r} is not of the form [A-Za-z0-9_-]+ "
+                         "(ids become file names; path separators and '..' are refused)")
+    return scan
 
 
 @dataclass
@@ -107,7 +138,10 @@ def read_scan_list(data_dir: str | Path) -> list[str]:
     path = connectivity_dir(data_dir) / SCANS_FILENAME
     if not path.is_file():
         raise FileNotFoundError(f"scan list not found: {path}")
-    return [line.strip() for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]
+    scans = [line.strip() for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]
+    for n, scan in enumerate(scans, start=1):
+        check_scan_id(scan, f"{path}: line {n}")
+    return scans
 
 
 def read_json_list(path: Path, what: str) -> list:
@@ -121,20 +155,61 @@ def read_json_list(path: Path, what: str) -> list:
     return items
 
 
+def _check_viewpoint_entry(path: Path, k: int, item: object, count: int) -> None:
+    """ValueError naming the file, the viewpoint and the field when one entry is malformed."""
+    if not isinstance(item, dict):
+        raise ValueError(f"{path}: viewpoint #{k} is a {type(item).__name__}, expected an object")
+    for key in ("image_id", "pose", "included", "unobstructed"):
+        if key not in item:
+            raise ValueError(f"{path}: viewpoint #{k} has no {key!r}")
+    if not is_safe_id(item["image_id"]):
+        raise ValueError(f"{path}: viewpoint #{k}: 'image_id' must be an id of letters, digits, '_' and '-', "
+                         f"got {item['image_id']!r}")
+    where = f"{path}: viewpoint {item['image_id']}"
+    pose = item["pose"]
+    if not isinstance(pose, list):
+        raise ValueError(f"{where}: 'pose' must be a list of {POSE_LEN} numbers, got {type(pose).__name__}")
+    if len(pose) != POSE_LEN:
+        raise ValueError(f"{where} has a pose of {len(pose)} values, expected {POSE_LEN}")
+    bad = [v for v in pose if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)]
+    if bad:
+        raise ValueError(f"{where}: 'pose' must hold {POSE_LEN} finite numbers, got {bad[0]!r}")
+    if not isinstance(item["included"], bool):
+        raise ValueError(f"{where}: 'included' must be true or false, got {item['included']!r}")
+    flags = item["unobstructed"]
+    if not isinstance(flags, list):
+        raise ValueError(f"{where}: 'unobstructed' must be a list of booleans, got {type(flags).__name__}")
+    if len(flags) != count:
+        raise ValueError(f"{where} has {len(flags)} unobstructed flags for {count} viewpoints")
+    if any(not isinstance(f, bool) for f in flags):
+        raise ValueError(f"{where}: 'unobstructed' must hold only true/false values")
+
+
+def _warn_if_asymmetric(path: Path, items: list[dict]) -> None:
+    """Warn once per file when ``unobstructed`` differs between (i, j) and (j, i) for included pairs."""
+    if path in _WARNED_ASYMMETRIC:
+        return
+    flags = np.array([item["unobstructed"] for item in items], dtype=bool).reshape(len(items), len(items))
+    included = np.array([item["included"] for item in items], dtype=bool)
+    both = np.outer(included, included)
+    one_sided = int(np.triu((flags != flags.T) & both, k=1).sum())
+    if one_sided:
+        _WARNED_ASYMMETRIC.add(path)
+        warnings.warn(f"{path}: 'unobstructed' is not symmetric for {one_sided} viewpoint pair(s); as DUET's "
+                      "load_nav_graphs, an edge is added when either side is unobstructed",
+                      AsymmetricConnectivityWarning, stacklevel=3)
+
+
 def load_scan_graph(data_dir: str | Path, scan: str) -> ScanGraph:
     """Read ``{data_dir}/connectivity/{scan}_connectivity.json`` into a :class:`ScanGraph`."""
+    check_scan_id(scan, connectivity_dir(data_dir))
     path = connectivity_dir(data_dir) / f"{scan}{CONNECTIVITY_SUFFIX}"
     if not path.is_file():
         raise FileNotFoundError(f"connectivity file for scan {scan!r} not found: {path}")
     items = read_json_list(path, "viewpoints")
     for k, item in enumerate(items):
-        for key in ("image_id", "pose", "included", "unobstructed"):
-            if key not in item:
-                raise ValueError(f"{path}: viewpoint #{k} has no {key!r}")
-        if len(item["pose"]) != POSE_LEN:
-            raise ValueError(f"{path}: viewpoint {item['image_id']} has a pose of {len(item['pose'])} values, expected {POSE_LEN}")
-        if len(item["unobstructed"]) != len(items):
-            raise ValueError(f"{path}: viewpoint {item['image_id']} has {len(item['unobstructed'])} unobstructed flags for {len(items)} viewpoints")
+        _check_viewpoint_entry(path, k, item, len(items))
+    _warn_if_asymmetric(path, items)
 
     def translation(item: dict) -> tuple[float, float, float]:
         pose = item["pose"]
@@ -205,6 +280,8 @@ class Connectivity:
         if cached is not None:
             return cached
         if scan not in self._scan_set:
+            if not is_safe_id(scan):
+                check_scan_id(scan, connectivity_dir(self.data_dir))
             raise ValueError(
                 f"unknown scan {scan!r}: not listed in {connectivity_dir(self.data_dir) / SCANS_FILENAME}"
             )

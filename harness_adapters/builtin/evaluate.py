@@ -7,13 +7,24 @@ The output folder holds ``run.json`` (the resolved config), ``results.jsonl`` (o
 finished episode, appended and flushed as it finishes: ``instr_id``, ``trajectory``, the
 submission triples and the episode's metrics), ``metrics.json`` (DUET's keys, rates x100, plus
 ``official``) and ``submit_{split}.json``. Rerunning into the same folder skips the finished
-episodes; a line cut short by a kill is dropped and its episode rerun. A folder written by a run
-with another agent, split, seed, decision budget or agent options is refused.
+episodes; a line cut short by a kill is dropped and its episode rerun, and a corrupt line elsewhere
+is moved to ``results.rejected.jsonl`` and its episode rerun. When the run's episode set is
+complete, ``results.jsonl`` is left in split order, so its bytes do not depend on interruptions.
+
+Run integrity: the folder is locked for the whole run (:mod:`.run_folder`: a second process is
+refused with the holder's PID) and ``run.json`` records the run's identity, the config fields
+that change results plus a data *fingerprint* (SHA-256 of the annotation file and of the
+connectivity files read, the selected episode ids, and the identity of every file or folder named
+in ``agent_options``: checkpoint, image store...). A rerun whose identity differs in any field is
+refused naming the field, so records of two runs never mix and ``metrics.json`` /
+``submit_{split}.json`` (written atomically) always cover the run's whole episode set. The whole
+split is validated before the first episode (:func:`.episodes.load_episodes_file`).
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import os
 import sys
@@ -24,14 +35,34 @@ from typing import Any
 from tagavlm_plugin.config_utils import ConfigError, load_config, to_dict
 from tagavlm_plugin.constants import MAX_DECISIONS
 
+from .run_folder import check_output_path, open_run_folder
+
 DATA_DIR_ENV = "TAGAVLM_DATA_DIR"
 RUN_FILE = "run.json"
 RESULTS_FILE = "results.jsonl"
+REJECTED_FILE = "results.rejected.jsonl"
+RANK_RESULTS_FILE = "results.rank{rank}.jsonl"
+"""Each rank's own records in a sharded run (merged into ``results.jsonl`` by rank 0)."""
+RANK_RESULTS_GLOB = "results.rank*.jsonl"
 METRICS_FILE = "metrics.json"
 SUBMISSION_FILE = "submit_{split}.json"
 DEFAULT_OUTPUT_ROOT = Path("runs")
-IDENTITY_FIELDS = ("agent", "split", "seed", "max_decisions", "agent_options")
-"""Fields that must match to resume into an existing output folder (they change the results)."""
+IDENTITY_FIELDS = ("agent", "split", "seed", "max_decisions", "agent_options", "fingerprint")
+"""Fields of ``run.json`` that must match to resume into an existing output folder (they change the results)."""
+RUN_KIND = "eval"
+RUN_MARKERS = (RUN_FILE, RESULTS_FILE)
+"""Files only an eval run writes: a non-empty folder without them (or our lock) is refused."""
+HASH_CHUNK_BYTES = 1 << 20
+SAMPLE_BYTES = 1 << 20
+"""Bytes hashed from each end of a large file named in ``agent_options`` (weights are GBs)."""
+CONTENT_SUFFIXES = (".json", ".yaml", ".yml", ".txt", ".model", ".safetensors", ".bin", ".pt", ".npy", ".index")
+"""Files of a folder in ``agent_options`` whose content (sampled) enters the fingerprint; others by name and size."""
+HASH_SHOWN = 12
+"""Hex digits of a digest shown in an identity mismatch message."""
+RECORD_KEYS = ("instr_id", "trajectory", "submission")
+"""Keys every ``results.jsonl`` record must have (else the line is rejected and its episode rerun)."""
+GT_RECORD_KEYS = ("metrics", "official")
+"""Keys a record must also have on a split with ground truth."""
 
 
 @dataclass
@@ -54,6 +85,8 @@ class EvalConfig:
     """Run only the first N episodes of the split (smoke tests); ``None`` = all."""
     seed: int = 0
     """Seed for stochastic agents (the random baseline)."""
+    allow_non_walk_gt: bool = False
+    """Score ground-truth paths that are not walks on the graph (R2R's all are; refused by default)."""
     agent_options: dict[str, Any] = field(default_factory=dict)
     """Options for the agent, validated by its factory (e.g. ``agent_options.max_moves``)."""
     progress: bool = True
@@ -70,6 +103,8 @@ class EvalConfig:
             raise ConfigError(f"max_decisions: must be >= 1, got {self.max_decisions}")
         if self.max_episodes is not None and self.max_episodes < 1:
             raise ConfigError(f"max_episodes: must be >= 1 or null, got {self.max_episodes}")
+        if self.output is not None:
+            check_output_path(self.output)
 
     def resolved_data_dir(self) -> Path:
         """``data_dir`` or ``$TAGAVLM_DATA_DIR``, checked to hold ``r2r/`` and ``connectivity/``."""
@@ -105,77 +140,189 @@ def _write_json_atomic(path: Path, data: Any) -> None:
     os.replace(tmp, path)
 
 
-def _identity(cfg: EvalConfig) -> dict:
-    return {name: to_dict(getattr(cfg, name)) for name in IDENTITY_FIELDS}
+def _sha256_file(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as fh:
+        for chunk in iter(lambda: fh.read(HASH_CHUNK_BYTES), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
 
 
-def _check_resume_identity(output: Path, cfg: EvalConfig) -> None:
+def _sampled_sha256(path: Path) -> str:
+    """SHA-256 of a file's size and of its first and last :data:`SAMPLE_BYTES` (whole file when small)."""
+    size = path.stat().st_size
+    if size <= 2 * SAMPLE_BYTES:
+        return _sha256_file(path)
+    digest = hashlib.sha256(str(size).encode())
+    with path.open("rb") as fh:
+        digest.update(fh.read(SAMPLE_BYTES))
+        fh.seek(size - SAMPLE_BYTES)
+        digest.update(fh.read(SAMPLE_BYTES))
+    return digest.hexdigest()
+
+
+def path_identity(path: Path) -> str:
+    """A cheap content identity of a checkpoint / image store / tokenizer file or folder."""
+    if path.is_file():
+        return _sampled_sha256(path)
+    digest = hashlib.sha256()
+    for f in sorted(p for p in path.rglob("*") if p.is_file()):
+        rel = f.relative_to(path).as_posix()
+        content = _sampled_sha256(f) if f.suffix in CONTENT_SUFFIXES else ""
+        digest.update(f"{rel}\0{f.stat().st_size}\0{content}\n".encode())
+    return digest.hexdigest()
+
+
+def _option_paths(options: Any, prefix: str = "agent_options") -> dict[str, str]:
+    """Identities of every string value of ``agent_options`` (nested) that names an existing file or folder."""
+    found: dict[str, str] = {}
+    if isinstance(options, dict):
+        for key, value in options.items():
+            found.update(_option_paths(value, f"{prefix}.{key}"))
+    elif isinstance(options, (list, tuple)):
+        for k, value in enumerate(options):
+            found.update(_option_paths(value, f"{prefix}[{k}]"))
+    elif isinstance(options, (str, Path)) and str(options) and Path(options).exists():
+        found[prefix] = path_identity(Path(options))
+    return found
+
+
+def data_fingerprint(cfg: EvalConfig, annotations: Path, connectivity_files: list[Path], items: list[dict]) -> dict:
+    """What determines the results besides the config fields: see the module docstring."""
+    ids = hashlib.sha256("\n".join(item["instr_id"] for item in items).encode()).hexdigest()
+    conn = hashlib.sha256()
+    for path in connectivity_files:
+        conn.update(f"{path.name}\0{_sha256_file(path)}\n".encode())
+    return {
+        "annotations": annotations.name,
+        "annotations_sha256": _sha256_file(annotations),
+        "connectivity_sha256": conn.hexdigest(),
+        "connectivity_files": len(connectivity_files),
+        "max_episodes": cfg.max_episodes,
+        "episodes": len(items),
+        "episode_ids_sha256": ids,
+        "agent_files": _option_paths(to_dict(cfg.agent_options)),
+    }
+
+
+def _identity(cfg: EvalConfig, fingerprint: dict) -> dict:
+    out = {name: to_dict(getattr(cfg, name)) for name in IDENTITY_FIELDS if name != "fingerprint"}
+    out["fingerprint"] = fingerprint
+    return out
+
+
+def _short(value: Any) -> str:
+    """``repr`` of a value for an identity message; a SHA-256 hex digest is cut to its first 12 digits."""
+    if isinstance(value, str) and len(value) == len(hashlib.sha256().hexdigest()):
+        return repr(value[:HASH_SHOWN] + "...")
+    return repr(value)
+
+
+def _check_resume_identity(output: Path, mine: dict) -> None:
     run_file = output / RUN_FILE
     if not run_file.is_file():
         return
     try:
         stored = json.loads(run_file.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise ConfigError(f"{run_file}: not valid JSON ({exc}); delete the output folder or choose another --output") from None
-    mine = _identity(cfg)
-    theirs = {k: stored.get(k) for k in IDENTITY_FIELDS}
-    diffs = [k for k in IDENTITY_FIELDS if mine[k] != theirs[k]]
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{run_file}: not valid JSON ({exc}); delete the output folder or choose another "
+                          "--output") from None
+    if not isinstance(stored, dict):
+        raise ConfigError(f"{run_file}: expected an object; delete the output folder or choose another --output")
+    diffs: list[tuple[str, Any, Any]] = []
+    for key in IDENTITY_FIELDS:
+        if key == "fingerprint" and isinstance(stored.get(key), dict):
+            for sub in sorted(set(mine[key]) | set(stored[key])):
+                if mine[key].get(sub) != stored[key].get(sub):
+                    diffs.append((f"fingerprint.{sub}", stored[key].get(sub), mine[key].get(sub)))
+        elif mine[key] != stored.get(key):
+            diffs.append((key, stored.get(key), mine[key]))
     if diffs:
-        details = ", ".join(f"{k}: folder has {theirs[k]!r}, this run has {mine[k]!r}" for k in diffs)
+        details = ", ".join(f"{k}: folder has {_short(theirs)}, this run has {_short(ours)}"
+                            for k, theirs, ours in diffs)
         raise ConfigError(
             f"output {output} holds a different run ({details}); refusing to mix results. "
             "Choose another --output or delete the folder."
         )
 
 
-def read_results(path: Path, known_ids: set[str] | None = None) -> dict[str, dict]:
-    """Finished episodes of ``results.jsonl`` keyed by ``instr_id``.
+@dataclass
+class ResultsFile:
+    """What :func:`read_results_file` found: the good records and the lines it moved aside."""
 
-    A last line cut short by a kill is removed from the file (its episode will be rerun); a
-    broken line anywhere else, or an ``instr_id`` outside ``known_ids``, raises ValueError.
+    done: dict[str, dict]
+    rejected: int = 0
+    truncated_tail: bool = False
+
+
+def read_results_file(path: Path, known_ids: set[str] | None = None,
+                      required_keys: tuple[str, ...] = ("instr_id",)) -> ResultsFile:
+    """Finished episodes of ``results.jsonl`` keyed by ``instr_id``; repairs the file.
+
+    A last line cut short by a kill is removed (its episode will be rerun). A broken line
+    anywhere else (not JSON, not an object, a missing key of ``required_keys``) is moved to
+    ``results.rejected.jsonl`` next to it and its episode is rerun; the good records stay. An
+    ``instr_id`` outside ``known_ids`` means the file belongs to another run: ValueError.
     """
     if not path.is_file():
-        return {}
+        return ResultsFile({})
     raw = path.read_bytes()
     *complete, remainder = raw.split(b"\n")
-    done: dict[str, dict] = {}
-    keep = 0  # bytes of the file that hold good records
+    out = ResultsFile({})
+    good: list[bytes] = []
+    bad: list[bytes] = []
 
     def parse(line: bytes, n: int) -> dict | None:
         try:
             record = json.loads(line)
         except ValueError:
             return None
-        if not isinstance(record, dict) or "instr_id" not in record:
+        if not isinstance(record, dict) or not isinstance(record.get("instr_id"), str):
             return None
         if known_ids is not None and record["instr_id"] not in known_ids:
-            raise ValueError(f"{path}: line {n}: instr_id {record['instr_id']!r} is not an episode of this split")
-        return record
+            raise ValueError(f"{path}: line {n}: instr_id {record['instr_id']!r} is not an episode of this run")
+        return None if any(k not in record for k in required_keys) else record
 
     for n, line in enumerate(complete, start=1):
         if not line.strip():
-            keep += len(line) + 1
             continue
         record = parse(line, n)
         if record is None:
             if n == len(complete) and not remainder.strip():
-                break  # cut short right at its newline: treat like a truncated tail
-            raise ValueError(f"{path}: line {n} is not a valid result record; delete the folder to rerun")
-        done.setdefault(record["instr_id"], record)
-        keep += len(line) + 1
-    else:
-        if remainder.strip():
-            record = parse(remainder, len(complete) + 1)
-            if record is not None:
-                done.setdefault(record["instr_id"], record)
-                keep += len(remainder)
-    if keep < len(raw) or (keep and not raw[:keep].endswith(b"\n")):
-        with path.open("r+b") as fh:
-            fh.truncate(keep)
-            if keep and not raw[:keep].endswith(b"\n"):
-                fh.seek(keep)
-                fh.write(b"\n")
-    return done
+                out.truncated_tail = True  # cut short right at its newline: a truncated tail
+                continue
+            bad.append(line)
+            continue
+        if record["instr_id"] not in out.done:
+            out.done[record["instr_id"]] = record
+            good.append(line)
+    if remainder.strip():
+        record = parse(remainder, len(complete) + 1)
+        if record is not None and record["instr_id"] not in out.done:
+            out.done[record["instr_id"]] = record
+            good.append(remainder)
+        elif record is None:
+            out.truncated_tail = True
+    if bad:
+        rejected_path = path.with_name(REJECTED_FILE)
+        with rejected_path.open("ab") as fh:
+            fh.write(b"".join(line + b"\n" for line in bad))
+        out.rejected = len(bad)
+    repaired = b"".join(line + b"\n" for line in good)
+    if repaired != raw:
+        _write_bytes_atomic(path, repaired)
+    return out
+
+
+def read_results(path: Path, known_ids: set[str] | None = None) -> dict[str, dict]:
+    """The records of :func:`read_results_file` (the file repaired the same way)."""
+    return read_results_file(path, known_ids).done
+
+
+def _write_bytes_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
 
 
 def _summary_table(metrics: dict[str, Any]) -> str:
@@ -192,70 +339,208 @@ def _summary_table(metrics: dict[str, Any]) -> str:
     return "\n".join([header, names, values, official])
 
 
+def _connectivity_files(data_dir: Path, items: list[dict]) -> list[Path]:
+    """The connectivity files a run over ``items`` reads: ``scans.txt`` and one file per scan."""
+    from .connectivity import CONNECTIVITY_SUFFIX, SCANS_FILENAME, connectivity_dir
+
+    folder = connectivity_dir(data_dir)
+    scans = sorted({item["scan"] for item in items})
+    return [folder / SCANS_FILENAME] + [folder / f"{scan}{CONNECTIVITY_SUFFIX}" for scan in scans]
+
+
+def _results_text(records: list[dict]) -> str:
+    return "".join(json.dumps(r) + "\n" for r in records)
+
+
+@dataclass
+class _Prepared:
+    """Everything a run checks before it writes: config, data, episode selection, identity."""
+
+    data_dir: Path
+    output: Path
+    env: Any
+    items: list[dict]
+    has_gt: bool
+    fingerprint: dict
+    identity: dict
+
+
+def _prepare(cfg: EvalConfig) -> _Prepared:
+    from .connectivity import Connectivity
+    from .env import R2RBatchEnv
+    from .episodes import load_episodes, split_file
+
+    data_dir = cfg.resolved_data_dir()
+    output = check_output_path(cfg.resolved_output())
+    connectivity = Connectivity(data_dir)
+    episodes = load_episodes(data_dir, cfg.split, connectivity, cfg.allow_non_walk_gt)
+    env = R2RBatchEnv(data_dir, cfg.split, batch_size=cfg.batch_size, connectivity=connectivity, episodes=episodes)
+    items = env.data if cfg.max_episodes is None else env.data[:cfg.max_episodes]
+    has_gt = all(item["instr_id"] in env.gt_trajs for item in items)
+    fingerprint = data_fingerprint(cfg, split_file(data_dir, cfg.split), _connectivity_files(data_dir, items), items)
+    return _Prepared(data_dir, output, env, items, has_gt, fingerprint, _identity(cfg, fingerprint))
+
+
+def _rank_files(output: Path) -> list[Path]:
+    return sorted(output.glob(RANK_RESULTS_GLOB))
+
+
+def _fold_rank_files(prep: _Prepared, required: tuple[str, ...]) -> dict[str, dict]:
+    """Rank 0 at the start of a run: every finished record of ``results.jsonl`` and of the rank files.
+
+    Rank files left by an earlier sharded run (finished or killed, any number of ranks) are merged
+    into ``results.jsonl`` (split order) and removed, so a run written by N processes resumes with M.
+    """
+    results_path = prep.output / RESULTS_FILE
+    known = {item["instr_id"] for item in prep.items}
+    found = read_results_file(results_path, known, required)
+    rejected = found.rejected
+    done = found.done
+    leftovers = _rank_files(prep.output)
+    for path in leftovers:
+        part = read_results_file(path, known, required)
+        rejected += part.rejected
+        for instr_id, record in part.done.items():
+            done.setdefault(instr_id, record)
+    if rejected:
+        print(f"eval: moved {rejected} corrupt line(s) of {results_path} to "
+              f"{results_path.with_name(REJECTED_FILE)}; their episodes are rerun", file=sys.stderr)
+    if leftovers:
+        ordered = [done[item["instr_id"]] for item in prep.items if item["instr_id"] in done]
+        _write_bytes_atomic(results_path, _results_text(ordered).encode("utf-8"))
+        for path in leftovers:
+            path.unlink()
+    return done
+
+
+def _score(env: Any, result: Any) -> dict:
+    """The ``results.jsonl`` record of one finished episode (metrics where the split has ground truth)."""
+    from .metrics import official_episode_metrics
+
+    line = result.to_json()
+    if result.instr_id in env.gt_trajs:
+        scan, gt_path = env.gt_trajs[result.instr_id]
+        graph = env.connectivity.graph(scan)
+        line["metrics"] = env.eval_item(result.instr_id, result.trajectory)
+        line["official"] = official_episode_metrics(graph.shortest_distances, graph.is_edge, result.submission, gt_path)
+    return line
+
+
 def run_evaluation(cfg: EvalConfig, stream=None) -> EvalOutcome:
-    """Run (or resume) ``cfg`` and write the output folder; prints the summary to ``stream``."""
+    """Run (or resume) ``cfg`` and write the output folder; prints the summary to ``stream``.
+
+    Everything is checked before anything is written: the config, the whole split (every
+    problem at once), the output folder (locked for the run) and the resume identity. Under a
+    launcher (``WORLD_SIZE > 1``, :mod:`.sharding`) every rank runs one shard and rank 0 merges
+    the shards into the same bytes a single process writes; other ranks return ``metrics=None``.
+    """
+    from .sharding import DistContext
+
+    ctx = DistContext.from_env()
+    try:
+        return _run_evaluation(cfg, stream if stream is not None else sys.stdout, ctx)
+    finally:
+        ctx.close()
+
+
+def _run_evaluation(cfg: EvalConfig, stream: Any, ctx: Any) -> EvalOutcome:
     from tqdm import tqdm
 
     from .agents import build_agent
-    from .env import R2RBatchEnv
-    from .metrics import aggregate, aggregate_official, official_episode_metrics
+    from .metrics import aggregate, aggregate_official
+    from .run_folder import verify_holder
+    from .runner import run_episodes
+    from .sharding import shard_items
     from .submission import validate_submission
 
-    stream = stream if stream is not None else sys.stdout
-    data_dir = cfg.resolved_data_dir()
-    output = cfg.resolved_output()
-    if output.exists() and not output.is_dir():
-        raise ConfigError(f"output: {output} exists and is not a folder")
-    _check_resume_identity(output, cfg)
-    env = R2RBatchEnv(data_dir, cfg.split, batch_size=cfg.batch_size)
-    items = env.data if cfg.max_episodes is None else env.data[:cfg.max_episodes]
-    agent = build_agent(cfg.agent, cfg, env)
+    prep = ctx.step(lambda: _prepare(cfg))
+    folder = ctx.step(lambda: open_run_folder(prep.output, RUN_KIND, RUN_MARKERS, lock=ctx.is_main))
+    try:
+        holder = ctx.all_gather(folder.holder)[0]
+        ctx.step(lambda: None if ctx.is_main else verify_holder(prep.output, holder))
+        ctx.step(lambda: _check_resume_identity(prep.output, prep.identity) if ctx.is_main else None)
+        if ctx.distributed:
+            _use_local_device(ctx.local_rank)
 
-    output.mkdir(parents=True, exist_ok=True)
-    record = to_dict(cfg)
-    record["data_dir"] = str(data_dir)
-    record["output"] = str(output)
-    _write_json_atomic(output / RUN_FILE, record)
+        def make_agent():
+            agent = build_agent(cfg.agent, cfg, prep.env)
+            if agent.requires_privileged and not prep.has_gt:
+                raise ConfigError(f"agent: {cfg.agent!r} needs the ground truth (it reads the goal), but split "
+                                  f"{cfg.split} has no ground-truth paths; run it on a split with paths")
+            return agent
 
-    results_path = output / RESULTS_FILE
-    done = read_results(results_path, set(env.by_instr_id))
-    todo = [item for item in items if item["instr_id"] not in done]
-    has_gt = all(item["instr_id"] in env.gt_trajs for item in items)
+        agent = ctx.step(make_agent)
+        required = RECORD_KEYS + (GT_RECORD_KEYS if prep.has_gt else ())
 
-    with results_path.open("a", encoding="utf-8") as fh, \
-            tqdm(total=len(items), initial=len(items) - len(todo), disable=not cfg.progress,
-                 desc=f"{cfg.agent} {cfg.split}", unit="ep", file=sys.stderr) as bar:
+        def start() -> dict[str, dict]:
+            if not ctx.is_main:
+                return {}
+            record = to_dict(cfg)
+            record["data_dir"] = str(prep.data_dir)
+            record["output"] = str(prep.output)
+            record["fingerprint"] = prep.fingerprint
+            _write_json_atomic(prep.output / RUN_FILE, record)
+            return _fold_rank_files(prep, required)
 
-        def on_result(result) -> None:
-            line = result.to_json()
-            if result.instr_id in env.gt_trajs:
-                scan, gt_path = env.gt_trajs[result.instr_id]
-                graph = env.connectivity.graph(scan)
-                line["metrics"] = env.eval_item(result.instr_id, result.trajectory)
-                line["official"] = official_episode_metrics(graph.shortest_distances, graph.is_edge,
-                                                            result.submission, gt_path)
-            fh.write(json.dumps(line) + "\n")
-            fh.flush()
-            done[result.instr_id] = line
-            bar.update(1)
+        done = ctx.step(start)
+        finished = set(ctx.all_gather(sorted(done))[0])
+        todo = [item for item in prep.items if item["instr_id"] not in finished]
+        mine = shard_items(todo, ctx.world_size)[ctx.rank] if ctx.distributed else todo
+        own_path = prep.output / (RANK_RESULTS_FILE.format(rank=ctx.rank) if ctx.distributed else RESULTS_FILE)
+        label = f"{cfg.agent} {cfg.split}" + (f" rank 0/{ctx.world_size}" if ctx.distributed else "")
 
-        from .runner import run_episodes
+        def run_shard() -> None:
+            with own_path.open("a", encoding="utf-8") as fh, \
+                    tqdm(total=len(prep.items) if not ctx.distributed else len(mine),
+                         initial=len(prep.items) - len(todo) if not ctx.distributed else 0,
+                         disable=not cfg.progress or not ctx.is_main, desc=label, unit="ep", file=sys.stderr) as bar:
 
-        run_episodes(env, agent, todo, cfg.max_decisions, on_result)
+                def on_result(result) -> None:
+                    line = _score(prep.env, result)
+                    fh.write(json.dumps(line) + "\n")
+                    fh.flush()
+                    done[result.instr_id] = line
+                    bar.update(1)
 
-    ordered = [done[item["instr_id"]] for item in items]
-    submission = [{"instr_id": r["instr_id"], "trajectory": r["submission"]} for r in ordered]
-    validate_submission(submission, env.data, env.connectivity, require_all=cfg.max_episodes is None)
-    _write_json_atomic(output / SUBMISSION_FILE.format(split=cfg.split), submission)
+                run_episodes(prep.env, agent, mine, cfg.max_decisions, on_result)
 
-    metrics: dict[str, Any] = {"agent": cfg.agent, "split": cfg.split, "episodes": len(ordered)}
-    if has_gt and ordered:
-        metrics.update(aggregate([r["metrics"] for r in ordered]))
-        metrics["official"] = aggregate_official([r["official"] for r in ordered])
-    _write_json_atomic(output / METRICS_FILE, metrics)
+        ctx.step(run_shard)
+        if not ctx.is_main:
+            return EvalOutcome(output=prep.output, episodes=len(prep.items), newly_run=len(mine), metrics=None)
+        results_path = prep.output / RESULTS_FILE
+        if ctx.distributed:
+            known = {item["instr_id"] for item in prep.items}
+            for path in _rank_files(prep.output):
+                done.update(read_results_file(path, known, required).done)
+        ordered = [done[item["instr_id"]] for item in prep.items]
+        canonical = _results_text(ordered).encode("utf-8")
+        if not results_path.is_file() or results_path.read_bytes() != canonical:  # split order, whatever happened
+            _write_bytes_atomic(results_path, canonical)
+        for path in _rank_files(prep.output):
+            path.unlink()
+        submission = [{"instr_id": r["instr_id"], "trajectory": r["submission"]} for r in ordered]
+        validate_submission(submission, prep.env.data, prep.env.connectivity, require_all=cfg.max_episodes is None)
+        submission_path = prep.output / SUBMISSION_FILE.format(split=cfg.split)
+        _write_json_atomic(submission_path, submission)
+        metrics: dict[str, Any] = {"agent": cfg.agent, "split": cfg.split, "episodes": len(ordered)}
+        if prep.has_gt:
+            metrics.update(aggregate([r["metrics"] for r in ordered]))
+            metrics["official"] = aggregate_official([r["official"] for r in ordered])
+        _write_json_atomic(prep.output / METRICS_FILE, metrics)
+    finally:
+        folder.release()
     print(_summary_table(metrics), file=stream)
-    return EvalOutcome(output=output, episodes=len(ordered), newly_run=len(todo),
-                       metrics=metrics if has_gt else None)
+    print(f"wrote {results_path}, {prep.output / METRICS_FILE} and {submission_path}", file=stream)
+    return EvalOutcome(output=prep.output, episodes=len(ordered), newly_run=len(todo),
+                       metrics=metrics if prep.has_gt else None)
+
+
+def _use_local_device(local_rank: int) -> None:
+    """Make ``cuda`` mean this rank's GPU (``LOCAL_RANK``), so agents built with ``device: cuda`` spread out."""
+    import torch
+
+    if torch.cuda.is_available():
+        torch.cuda.set_device(local_rank % torch.cuda.device_count())
 
 
 def config_from_args(args: argparse.Namespace) -> EvalConfig:
@@ -267,6 +552,8 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
             base[key] = value
     if getattr(args, "no_progress", False):
         base["progress"] = False
+    if getattr(args, "allow_non_walk_gt", False):
+        base["allow_non_walk_gt"] = True
     return load_config(EvalConfig, args.config, list(args.set or []), base=base)
 
 
@@ -291,5 +578,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     parser.add_argument("--data-dir", dest="data_dir", help="folder with r2r/ and connectivity/")
     parser.add_argument("--output", help="output folder (reuse it to resume)")
     parser.add_argument("--no-progress", dest="no_progress", action="store_true", help="hide the progress bar")
+    parser.add_argument("--allow-non-walk-gt", dest="allow_non_walk_gt", action="store_true",
+                        help="score ground-truth paths that are not walks on the navigation graph")
     parser.set_defaults(func=_run_command)
     return parser

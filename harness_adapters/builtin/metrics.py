@@ -32,6 +32,23 @@ DUET_KEYS = ("action_steps", "steps", "lengths", "nav_error", "oracle_error", "s
 OFFICIAL_KEYS = ("length", "nav_error", "oracle_error", "steps", "success_rate", "oracle_rate", "spl")
 
 
+def _goal_row(distances: Distances, goal: str, viewpoints: Sequence[str]) -> Mapping[str, float]:
+    """``distances[goal]``, checked to reach every viewpoint of ``viewpoints`` and ``goal`` itself.
+
+    A goal on another island of the graph (or a viewpoint with no neighbours) has no geodesic
+    distance; raise ValueError naming both rather than a bare KeyError.
+    """
+    try:
+        row = distances[goal]
+    except KeyError:
+        raise ValueError(f"goal viewpoint {goal!r} is not a viewpoint of the navigation graph") from None
+    for vp in viewpoints:
+        if vp not in row:
+            raise ValueError(f"viewpoint {vp!r} is not reachable from the goal {goal!r} on the navigation graph "
+                             "(no geodesic distance: check the connectivity or the ground-truth path)")
+    return row
+
+
 def _path_length(distances: Distances, nodes: Sequence[str]) -> float:
     return float(sum(distances[a][b] for a, b in zip(nodes[:-1], nodes[1:])))
 
@@ -75,7 +92,7 @@ def episode_metrics(distances: Distances, trajectory: Sequence[Sequence[str]], g
     if path[0] != gt_path[0]:
         raise ValueError(f"trajectory starts at {path[0]!r}, not at the episode start {gt_path[0]!r}")
     goal = gt_path[-1]
-    goal_row = distances[goal]
+    goal_row = _goal_row(distances, goal, [*path, *gt_path])
     nav_error = float(goal_row[path[-1]])
     oracle_error = float(min(goal_row[vp] for vp in path))
     length = _path_length(distances, path)
@@ -134,8 +151,8 @@ def official_episode_metrics(distances: Distances, is_edge, triples: Sequence[Se
     start, goal = gt_path[0], gt_path[-1]
     if triples[0][0] != start:
         raise ValueError(f"trajectory starts at {triples[0][0]!r}, not at the episode start {start!r}")
-    goal_row = distances[goal]
     viewpoints = [t[0] for t in triples]
+    goal_row = _goal_row(distances, goal, [*viewpoints, start])
     length = 0.0
     for prev, curr in zip(viewpoints[:-1], viewpoints[1:]):
         if prev != curr:

@@ -44,10 +44,12 @@ from tagavlm_plugin.training.samples import (
 from .candidates import make_candidates
 from .connectivity import CONNECTIVITY_DIRNAME, CONNECTIVITY_SUFFIX, Connectivity
 from .episodes import check_episodes, load_episodes_file, snap_heading, split_file
+from .run_folder import open_run_folder
 
 STATUS_IN_PROGRESS = "in_progress"
 STATUS_COMPLETE = "complete"
 HASH_CHUNK_BYTES = 1 << 20
+RUN_KIND = "build-sap"
 
 
 @dataclass(frozen=True)
@@ -308,12 +310,19 @@ def build_sap(config: SapBuildConfig, output: str | os.PathLike,
     """Write ``output/samples.jsonl`` and ``output/manifest.json``; resumes a partial build.
 
     ``progress(done, total)`` is called after every instruction (e.g. to drive a tqdm bar).
-    Raises ValueError when ``output`` holds a build with another config or other source files.
+    Raises ValueError when ``output`` holds a build with another config or other source files;
+    the folder is checked and locked by :func:`.run_folder.open_run_folder` (a second build into
+    it is refused with the holder's PID; a non-empty folder that is not a SAP build is refused).
     """
     t0 = time.perf_counter()
-    out = Path(output)
-    out.mkdir(parents=True, exist_ok=True)
-    loaded = [(_source_episodes(s), s) for s in config.sources]
+    loaded = [(_source_episodes(s), s) for s in config.sources]  # every source validated before writing
+    with open_run_folder(output, RUN_KIND, (MANIFEST_FILENAME, SAMPLES_FILENAME)) as folder:
+        return _build_into(config, folder.path, loaded, progress, t0)
+
+
+def _build_into(config: SapBuildConfig, out: Path, loaded: list[tuple[tuple[list[dict], Connectivity], SapSource]],
+                progress: Callable[[int, int], None] | None, t0: float) -> SapBuildReport:
+    """The build of :func:`build_sap` into the locked folder ``out``."""
     sources_meta = []
     for (episodes, _), source in loaded:
         sources_meta.append({
@@ -332,7 +341,12 @@ def build_sap(config: SapBuildConfig, output: str | os.PathLike,
     samples_path = out / SAMPLES_FILENAME
     fresh = _manifest(config, sources_meta, None)
     if manifest_path.exists():
-        old = json.loads(manifest_path.read_text(encoding="utf-8"))
+        try:
+            old = json.loads(manifest_path.read_text(encoding="utf-8"))
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise ValueError(f"{manifest_path}: not a valid manifest ({exc}); use a fresh --output folder") from None
+        if not isinstance(old, dict):
+            raise ValueError(f"{manifest_path}: not a valid manifest (not an object); use a fresh --output folder")
         for key in ("format", "version", "config_hash", "sources"):
             if old.get(key) != fresh[key]:
                 raise ValueError(

@@ -133,9 +133,14 @@ def make_validation_callback(config, data_dir: Path | None):
 
 
 def run_train_command(args: argparse.Namespace) -> int:
+    from harness_adapters.builtin.run_folder import open_run_folder
     from tagavlm_plugin.config_utils import ConfigError, load_config
+    from tagavlm_plugin.training import recipe as recipe_module
     from tagavlm_plugin.training.config import TrainConfig
-    from tagavlm_plugin.training.recipe import SapRecipe
+
+    # What only a train run writes into checkpoint.output_dir (a non-empty folder without them is refused).
+    markers = (recipe_module.CONFIG_FILENAME, recipe_module.CHECKPOINTS_DIRNAME, recipe_module.METRICS_FILENAME,
+               recipe_module.FINAL_DIRNAME)
 
     try:
         config = load_config(TrainConfig, args.config, args.overrides)
@@ -143,7 +148,12 @@ def run_train_command(args: argparse.Namespace) -> int:
     except (ConfigError, ValueError, FileNotFoundError) as exc:
         print(f"tagavlm train: {exc}", file=sys.stderr)
         return 2
-    recipe = SapRecipe(config, validate=validate)
+    try:  # rank 0 checks and locks checkpoint.output_dir for the whole run (other ranks work inside it)
+        folder = open_run_folder(config.checkpoint.output_dir, "train", markers, what="checkpoint.output_dir")
+    except ConfigError as exc:
+        print(f"tagavlm train: {exc}", file=sys.stderr)
+        return 2
+    recipe = recipe_module.SapRecipe(config, validate=validate)
     try:
         recipe.setup()
         recipe.train()
@@ -152,6 +162,7 @@ def run_train_command(args: argparse.Namespace) -> int:
         return 2
     finally:
         recipe.cleanup()
+        folder.close()
     return 0
 
 

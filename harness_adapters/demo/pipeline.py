@@ -47,6 +47,8 @@ DEFAULT_DEMO_CONFIG = Path("eval_configs/demo.yaml")
 CACHE_ENV = "TAGAVLM_CACHE"
 DEFAULT_CACHE_DIR = Path(".cache/demo")
 DEFAULT_OUTPUT_DIR = Path("runs/demo")
+DEMO_OUTPUT_MARKERS = ("runs", "report")
+"""What only a demo writes into its output folder (a non-empty folder without them is refused)."""
 EVAL_SPLIT = "val_unseen"
 """The demo reports on houses never seen in training, like R2R's val unseen."""
 BASELINES = ("random", "stop", "shortest")
@@ -575,7 +577,19 @@ def write_demo_report(cfg: DemoConfig, world: Any, metrics: dict[str, dict[str, 
 
 
 def run_demo(cfg: DemoConfig, retrain: bool = False, log: Log = _stderr_log) -> DemoResult:
-    """All phases of the demo (see the module docstring); cached products are reused."""
+    """All phases of the demo (see the module docstring); cached products are reused.
+
+    ``output_dir`` is checked and locked for the run (``builtin.run_folder``): a second demo into
+    it is refused with the holder's PID, and a non-empty folder that is not a demo output is refused.
+    """
+    from harness_adapters.builtin.run_folder import open_run_folder
+
+    with open_run_folder(cfg.output_dir, "demo", DEMO_OUTPUT_MARKERS, what="output_dir"):
+        return _run_demo(cfg, retrain, log)
+
+
+def _run_demo(cfg: DemoConfig, retrain: bool, log: Log) -> DemoResult:
+    """:func:`run_demo` inside its locked output folder."""
     from harness_adapters.analysis.report import markdown_table, table_row
 
     cache = cfg.resolved_cache_dir()

@@ -16,7 +16,7 @@ from harness_adapters.builtin.agents import register_agent
 from harness_adapters.builtin.baselines import ShortestAgent
 from harness_adapters.builtin.connectivity import Connectivity
 from harness_adapters.builtin.episodes import load_episodes
-from harness_adapters.builtin.evaluate import EvalConfig, read_results, run_evaluation
+from harness_adapters.builtin.evaluate import EvalConfig, read_results, read_results_file, run_evaluation
 from harness_adapters.builtin.metrics import DUET_KEYS, OFFICIAL_KEYS
 from harness_adapters.builtin.submission import validate_submission_file
 from harness_adapters.cli import main
@@ -122,19 +122,25 @@ def test_missing_data_dir(tmp_path, monkeypatch, capsys):
 
 def test_resume_skips_finished_and_refuses_other_runs(world, tmp_path):
     out = tmp_path / "resume"
-    first = run_evaluation(EvalConfig(agent="random", split="val_tiny", data_dir=world, output=out,
-                                      max_episodes=10, progress=False))
-    assert (first.episodes, first.newly_run) == (10, 10)
     full = run_evaluation(EvalConfig(agent="random", split="val_tiny", data_dir=world, output=out, progress=False))
-    assert (full.episodes, full.newly_run) == (60, 50)
+    assert (full.episodes, full.newly_run) == (60, 60)
+    complete = (out / "results.jsonl").read_text()
+    lines = complete.splitlines(keepends=True)
+    (out / "results.jsonl").write_text("".join(lines[:10]))  # as if stopped after 10 episodes
+    resumed = run_evaluation(EvalConfig(agent="random", split="val_tiny", data_dir=world, output=out, progress=False))
+    assert (resumed.episodes, resumed.newly_run) == (60, 50) and resumed.metrics == full.metrics
     again = run_evaluation(EvalConfig(agent="random", split="val_tiny", data_dir=world, output=out, progress=False))
     assert again.newly_run == 0 and again.metrics == full.metrics
-    ids = [json.loads(l)["instr_id"] for l in (out / "results.jsonl").read_text().splitlines()]
-    assert len(ids) == len(set(ids)) == 60
+    assert (out / "results.jsonl").read_text() == complete
     with pytest.raises(ConfigError, match=r"holds a different run \(agent: folder has 'random', this run has 'stop'"):
         run_evaluation(EvalConfig(agent="stop", split="val_tiny", data_dir=world, output=out, progress=False))
     with pytest.raises(ConfigError, match="seed: folder has 0, this run has 1"):
         run_evaluation(EvalConfig(agent="random", split="val_tiny", data_dir=world, output=out, seed=1, progress=False))
+    metrics_before = (out / "metrics.json").read_bytes()
+    with pytest.raises(ConfigError, match="fingerprint.max_episodes: folder has None, this run has 10"):
+        run_evaluation(EvalConfig(agent="random", split="val_tiny", data_dir=world, output=out, max_episodes=10,
+                                  progress=False))
+    assert (out / "metrics.json").read_bytes() == metrics_before  # not overwritten with a 10-episode version
 
 
 def test_read_results_drops_truncated_tail(tmp_path):
@@ -144,11 +150,13 @@ def test_read_results_drops_truncated_tail(tmp_path):
     assert path.read_text() == '{"instr_id": "1_0"}\n{"instr_id": "1_1"}\n'
     path.write_text('{"instr_id": "1_0"}\n{"instr_id": "1_1"}')  # complete record, newline lost
     assert list(read_results(path)) == ["1_0", "1_1"] and path.read_text().endswith("}\n")
-    path.write_text('{"instr_id": "1_0"}\nnot json\n{"instr_id": "1_1"}\n')
-    with pytest.raises(ValueError, match="line 2 is not a valid result record"):
-        read_results(path)
+    path.write_text('{"instr_id": "1_0"}\nnot json\n{"instr_id": "1_1"}\n[1]\n{"instr_id": "1_2"}\n')
+    found = read_results_file(path)  # corrupt lines in the middle: moved aside, the good records kept
+    assert list(found.done) == ["1_0", "1_1", "1_2"] and found.rejected == 2
+    assert path.read_text() == '{"instr_id": "1_0"}\n{"instr_id": "1_1"}\n{"instr_id": "1_2"}\n'
+    assert (tmp_path / "results.rejected.jsonl").read_text() == "not json\n[1]\n"
     path.write_text('{"instr_id": "9_9"}\n')
-    with pytest.raises(ValueError, match="instr_id '9_9' is not an episode of this split"):
+    with pytest.raises(ValueError, match="instr_id '9_9' is not an episode of this run"):
         read_results(path, {"1_0"})
 
 
@@ -204,3 +212,88 @@ def test_shipped_baseline_configs_load_and_name_their_command(path):
     assert first.startswith("# tagavlm eval --config ") and f"eval_configs/{path.name}" in first
     cfg = load_config(EvalConfig, path)
     assert cfg.agent in {"shortest", "random", "stop"} and cfg.split in {"val_seen", "val_unseen"}
+
+
+def _slow_eval_cmd(world, out, agent=SLOW_AGENT, delay_s=DELAY_S, batch_size=1):
+    script = textwrap.dedent(f"""
+        import sys
+        sys.path.insert(0, {str(REPO_ROOT)!r})
+        from tests.adapters import test_builtin_eval  # registers {SLOW_AGENT}
+        from harness_adapters.cli import main
+        sys.exit(main(sys.argv[1:]))
+    """)
+    return [sys.executable, "-c", script, "eval", "--agent", agent, "--split", "val_tiny", "--data-dir",
+            str(world), "--output", str(out), "--no-progress", "--set", f"batch_size={batch_size}",
+            "--set", f"agent_options.delay_s={delay_s}"]
+
+
+def _wait_for_lines(proc, results: Path, lines: int, timeout_s: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if results.is_file() and results.read_text().count("\n") >= lines:
+            return
+        if proc.poll() is not None:
+            pytest.fail(f"eval exited early: {proc.communicate()[1].decode()[-2000:]}")
+        time.sleep(0.01)
+    pytest.fail(f"eval wrote fewer than {lines} lines in {timeout_s} s")
+
+
+def test_second_process_into_the_same_folder_is_refused(world, tmp_path):
+    """Two processes, one output folder: the second (same or another agent) stops at once naming the PID."""
+    from tests.reliability.fuzzing import expect_refusal
+
+    out = tmp_path / "shared"
+    holder_delay_s = 0.1  # the holder must outlive the three refused attempts
+    proc = subprocess.Popen(_slow_eval_cmd(world, out, delay_s=holder_delay_s), cwd=REPO_ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        _wait_for_lines(proc, out / "results.jsonl", 1)
+        for agent in (SLOW_AGENT, "random"):
+            second = subprocess.run(_slow_eval_cmd(world, out, agent=agent, delay_s=holder_delay_s), cwd=REPO_ROOT,
+                                    capture_output=True, text=True, timeout=120)
+            assert second.returncode == 2, second.stderr
+            assert f"is in use by another tagavlm process (PID {proc.pid})" in second.stderr
+            assert "Traceback" not in second.stderr
+        expect_refusal(["eval", "--agent", "stop", "--split", "val_tiny", "--data-dir", str(world), "--output",
+                        str(out), "--no-progress"], names=[str(out), f"PID {proc.pid}"], protect=[world])
+        assert proc.poll() is None, "the holder finished before the refused attempts: nothing was tested"
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    # The killed holder's lock is gone with it: the same run resumes, with each episode exactly once.
+    resumed = run_evaluation(EvalConfig(agent=SLOW_AGENT, split="val_tiny", data_dir=world, output=out, batch_size=60,
+                                        agent_options={"delay_s": holder_delay_s}, progress=False))
+    ids = [json.loads(line)["instr_id"] for line in (out / "results.jsonl").read_text().splitlines()]
+    assert resumed.episodes == 60 and len(ids) == len(set(ids)) == 60
+
+
+KILL_POINTS = 3
+KILL_SEED = 15
+
+
+def test_kill_at_random_points_then_resume_is_identical(world, tmp_path):
+    """SIGKILL at 3 seeded random points (mid-write included), resume each time: byte-identical output."""
+    import random
+
+    rng = random.Random(KILL_SEED)
+    reference = tmp_path / "reference"
+    run_evaluation(EvalConfig(agent=SLOW_AGENT, split="val_tiny", data_dir=world, output=reference,
+                              agent_options={"delay_s": DELAY_S}, progress=False))
+    out = tmp_path / "killed"
+    results = out / "results.jsonl"
+    targets = sorted(rng.sample(range(2, 58), KILL_POINTS))
+    for target in targets:
+        proc = subprocess.Popen(_slow_eval_cmd(world, out), cwd=REPO_ROOT, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE)
+        try:
+            _wait_for_lines(proc, results, target)
+            time.sleep(rng.uniform(0.0, DELAY_S))  # anywhere inside the next decision or write
+        finally:
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait()
+        assert proc.returncode == -signal.SIGKILL
+    final = subprocess.run(_slow_eval_cmd(world, out), cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
+    assert final.returncode == 0, final.stderr
+    for name in ("results.jsonl", "metrics.json", "submit_val_tiny.json"):
+        assert (out / name).read_bytes() == (reference / name).read_bytes(), name
+    assert f"wrote {out / 'results.jsonl'}" in final.stdout

@@ -163,7 +163,7 @@ def test_path_that_leaves_the_graph_names_the_instruction(tmp_path, data_dir):
     aug = tmp_path / "bad.json"
     aug.write_text(json.dumps(items))
     source = augmentation_source(aug, data_dir, "bad")
-    with pytest.raises(ValueError, match=f"instruction {items[0]['path_id']}_0: .*not observed"):
+    with pytest.raises(ValueError, match=f"path_id {items[0]['path_id']}: 'path' step 0 .* is not an edge"):
         build_sap(SapBuildConfig(sources=(source,)), tmp_path / "out")
 
 
