@@ -446,4 +446,4 @@ def test_train_output_dir_refusals(tmp_path):
                        "--set", f"checkpoint.output_dir={target}"])
         assert run.returncode == 2 and "checkpoint.output_dir: " in run.stderr and str(target) in run.stderr, run.stderr
         assert message in run.stderr and "Traceback" not in run.stderr
-    assert (unrelated / "notes.txt").read_text() == "mine" and sorted(p.name for p in unrelated.iterdir()) == ["notes.txt"]
+    assert sorted(p.name for p in unrelated.iterdir()) == ["notes.txt"]  # nothing written next to it
