@@ -19,6 +19,12 @@ in ``agent_options``: checkpoint, image store...). A rerun whose identity differ
 refused naming the field, so records of two runs never mix and ``metrics.json`` /
 ``submit_{split}.json`` (written atomically) always cover the run's whole episode set. The whole
 split is validated before the first episode (:func:`.episodes.load_episodes_file`).
+
+Sharded (:mod:`.sharding`): ``torchrun --nproc_per_node N -m harness_adapters.cli eval ...`` or
+``accelerate launch --num_processes N -m harness_adapters.cli eval ...`` gives each rank a shard of
+the episodes still to run; each appends to its own ``results.rank{r}.jsonl``, and rank 0 merges
+them into the files above, byte-identical to a single-process run. A folder written by N
+processes resumes with any number (the rank files of a killed run are folded in at the start).
 """
 from __future__ import annotations
 
