@@ -447,3 +447,19 @@ def test_train_output_dir_refusals(tmp_path):
         assert run.returncode == 2 and "checkpoint.output_dir: " in run.stderr and str(target) in run.stderr, run.stderr
         assert message in run.stderr and "Traceback" not in run.stderr
     assert sorted(p.name for p in unrelated.iterdir()) == ["notes.txt"]  # nothing written next to it
+
+
+def test_demo_output_dir_is_checked_before_any_work(tmp_path):
+    """``tagavlm demo`` checks and locks its ``output_dir`` before it builds a world or trains anything."""
+    from harness_adapters.demo.pipeline import load_demo_config, run_demo
+
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    unrelated = tmp_path / "photos"
+    unrelated.mkdir()
+    (unrelated / "cat.jpg").write_bytes(b"jpg")
+    for target, message in ((afile, "exists and is not a folder"), (unrelated, "not a tagavlm demo folder")):
+        cfg = load_demo_config(None, [], cache_dir=tmp_path / "cache", output_dir=target)
+        with pytest.raises(RunFolderError, match=f"output_dir: .*{message}"):
+            run_demo(cfg, log=lambda message: None)
+    assert not (tmp_path / "cache").exists()  # refused before the world was built
