@@ -16,7 +16,10 @@ Layouts (detected from ``config.json``):
 Weights are read from ``model.safetensors`` (optionally sharded with ``model.safetensors.index.json``)
 or ``pytorch_model*.bin`` files, which are opened only with ``torch.load(weights_only=True)``.
 Missing or mis-shaped tensors raise ``CheckpointError`` listing all of them; unexpected tensors
-raise too unless ``allow_unexpected=True`` (then they are listed in a warning).
+raise too unless ``allow_unexpected=True`` (then they are listed in a warning). So do integer tensors
+where the model holds floats and any NaN / inf value (a corrupted or mis-exported checkpoint would
+otherwise evaluate "normally" to garbage), and every unreadable file (not JSON, not safetensors,
+a bad config field) is named in the message.
 """
 from __future__ import annotations
 
@@ -30,9 +33,12 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from huggingface_hub.errors import StrictDataclassError
 from transformers import Qwen2Config, SiglipVisionConfig
 
+from .config_utils import check_device, check_output_folder
 from .configuration import DEFAULT_IMAGE_TOKEN_ID, DEFAULT_POOL_STRIDE, TagaVLMConfig
+from .errors import UserInputError
 from .modeling import TagaVLMForConditionalGeneration
 from .star_attention import STAR_ATTR
 
@@ -45,6 +51,11 @@ PICKLE_FILE = "pytorch_model.bin"
 PICKLE_INDEX = "pytorch_model.bin.index.json"
 TOKENIZER_FILES = ("tokenizer.json", "tokenizer_config.json", "vocab.json", "tokenizer.model")
 """Any of these next to the weights means the folder ships its tokenizer."""
+TOKENIZER_JSON_FILES = ("tokenizer.json", "tokenizer_config.json", "vocab.json", "special_tokens_map.json",
+                        "added_tokens.json")
+"""Tokenizer files that must parse as JSON (checked first, so the message names the file)."""
+FINITE_CHECK_CHUNK = 1 << 24
+"""Elements per ``isfinite`` pass: bounds the temporary mask of a 7B embedding to 16 MB."""
 
 LLAVA_QWEN_ARCHITECTURE = "LlavaQwenForCausalLM"
 LLAVA_QWEN_MODEL_TYPES = ("llava", "llava_qwen")
@@ -96,8 +107,17 @@ class CheckpointFormat(str, enum.Enum):
     HF_LLAVA_ONEVISION = "hf_llava_onevision"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UserInputError, ValueError):
     """A checkpoint folder that cannot be loaded; the message names the files / tensors at fault."""
+
+
+def _read_json(path: Path, what: str) -> Any:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as error:
+        raise CheckpointError(f"{path} is not valid JSON ({what}): not UTF-8 text ({error.reason})") from None
+    except json.JSONDecodeError as error:
+        raise CheckpointError(f"{path} is not valid JSON ({what}): {error}") from None
 
 
 # --- reading ------------------------------------------------------------------------------------
@@ -108,10 +128,13 @@ def read_config_dict(path: str | Path) -> dict[str, Any]:
     config_path = Path(path) / CONFIG_FILE
     if not config_path.is_file():
         raise CheckpointError(f"no {CONFIG_FILE} in {path}")
-    try:
-        return json.loads(config_path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as error:
-        raise CheckpointError(f"{config_path} is not valid JSON: {error}") from error
+    config = _read_json(config_path, "the model config")
+    if not isinstance(config, dict):
+        raise CheckpointError(f"{config_path}: top level must be a JSON object, got {type(config).__name__}")
+    for key in ("text_config", "vision_config"):
+        if config.get(key) is not None and not isinstance(config[key], dict):
+            raise CheckpointError(f"{config_path}: {key} must be a JSON object, got {type(config[key]).__name__}")
+    return config
 
 
 def detect_format(path: str | Path) -> CheckpointFormat:
@@ -136,9 +159,15 @@ def _weight_files(folder: Path) -> list[Path]:
     for index_name, single_name in ((SAFETENSORS_INDEX, SAFETENSORS_FILE), (PICKLE_INDEX, PICKLE_FILE)):
         index_path = folder / index_name
         if index_path.is_file():
-            weight_map = json.loads(index_path.read_text(encoding="utf-8")).get("weight_map")
+            index = _read_json(index_path, "the shard index")
+            weight_map = index.get("weight_map") if isinstance(index, dict) else None
             if not isinstance(weight_map, dict) or not weight_map:
                 raise CheckpointError(f"{index_path} has no 'weight_map'")
+            odd = sorted({repr(name) for name in weight_map.values()
+                          if not isinstance(name, str) or not name or Path(name).name != name})
+            if odd:
+                raise CheckpointError(f"{index_path}: weight_map names shards that are not file names "
+                                      f"in {folder}: {odd[:5]}")
             shards = sorted(set(weight_map.values()))
             absent = [name for name in shards if not (folder / name).is_file()]
             if absent:
@@ -153,12 +182,17 @@ def _weight_files(folder: Path) -> list[Path]:
 
 def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     """All tensors of a checkpoint folder on CPU (safetensors, or pickles with ``weights_only=True``)."""
+    from safetensors import SafetensorError
     from safetensors.torch import load_file
 
     state_dict: dict[str, torch.Tensor] = {}
     for file in _weight_files(Path(path)):
         if file.suffix == ".safetensors":
-            shard = load_file(str(file), device="cpu")
+            try:
+                shard = load_file(str(file), device="cpu")
+            except (SafetensorError, OSError, ValueError, RuntimeError) as error:
+                raise CheckpointError(f"{file} is not a readable safetensors file (corrupt or truncated?): "
+                                      f"{error}") from None
         else:
             try:
                 shard = torch.load(file, map_location="cpu", weights_only=True)
@@ -178,12 +212,20 @@ def load_tokenizer(path: str | Path) -> Any | None:
     folder = Path(path)
     if not any((folder / name).is_file() for name in TOKENIZER_FILES):
         return None
+    for name in TOKENIZER_JSON_FILES:
+        if (folder / name).is_file():
+            _read_json(folder / name, "a tokenizer file")
     from transformers import AutoTokenizer, PreTrainedConfig
 
     # A bare config keeps AutoTokenizer from parsing a foreign config.json (LLaVA-NeXT's says
     # model_type "llava", which transformers reads as an unrelated LlavaConfig); the tokenizer class
     # comes from tokenizer_config.json.
-    return AutoTokenizer.from_pretrained(str(folder), local_files_only=True, config=PreTrainedConfig())
+    try:
+        return AutoTokenizer.from_pretrained(str(folder), local_files_only=True, config=PreTrainedConfig())
+    except Exception as error:  # noqa: BLE001 - any failure here is a bad tokenizer file; re-raised naming the folder
+        message = " ".join(str(error).split())
+        raise CheckpointError(f"the tokenizer files in {folder} cannot be loaded: {type(error).__name__}: {message}") \
+            from None
 
 
 # --- llava_qwen (authors' TagaVLM, LLaVA-OneVision base) ----------------------------------------
@@ -410,8 +452,13 @@ def load_mapped_state_dict(
     source: str,
     allow_missing_star: bool,
     allow_unexpected: bool = False,
+    progress: bool = False,
 ) -> None:
-    """Copy ``mapped`` into ``model`` after checking every tensor; errors list all problems at once."""
+    """Copy ``mapped`` into ``model`` after checking every tensor; errors list all problems at once.
+
+    ``progress``: a progress bar over the tensors while their values are checked (on stderr, and only
+    when it is a terminal).
+    """
     expected = model.state_dict()
     tied = set(getattr(model, "all_tied_weights_keys", {}) or {}) if model.config.tie_word_embeddings else set()
     star_keys = {key for key in expected if OUR_STAR_SUFFIX in key}
@@ -424,11 +471,21 @@ def load_mapped_state_dict(
         if key in expected and tuple(tensor.shape) != tuple(expected[key].shape)
     )
     unexpected = sorted(unknown + [key for key in mapped if key not in expected])
+    not_float = sorted(
+        f"{key}: {str(tensor.dtype).removeprefix('torch.')}"
+        for key, tensor in mapped.items()
+        if key in expected and expected[key].is_floating_point() and not tensor.is_floating_point()
+    )
+    non_finite = _non_finite_tensors({key: tensor for key, tensor in mapped.items() if key in expected}, progress)
     problems = []
     if missing_other or (missing_star and not allow_missing_star):
         problems.append(f"missing tensors ({len(missing_other) + len(missing_star)}): {missing_other + missing_star}")
     if mis_shaped:
         problems.append(f"mis-shaped tensors ({len(mis_shaped)}): {mis_shaped}")
+    if not_float:
+        problems.append(f"non-float tensors where the model holds floats ({len(not_float)}): {not_float}")
+    if non_finite:
+        problems.append(f"tensors with NaN or inf values ({len(non_finite)}): {non_finite}")
     if unexpected and not allow_unexpected:
         problems.append(f"unexpected tensors ({len(unexpected)}): {unexpected}")
     if problems:
@@ -447,6 +504,39 @@ def load_mapped_state_dict(
     model.tie_weights()
 
 
+def _non_finite_tensors(tensors: dict[str, torch.Tensor], progress: bool = False) -> list[str]:
+    """Names (with counts) of the floating-point tensors holding a NaN or an infinity."""
+    from tqdm.auto import tqdm
+
+    found = []
+    for key, tensor in tqdm(tensors.items(), desc="checking tensors", unit="tensor", total=len(tensors),
+                            disable=None if progress else True):  # None: shown only on a terminal
+        if not tensor.is_floating_point():
+            continue
+        bad = sum(int((~torch.isfinite(chunk)).sum()) for chunk in tensor.reshape(-1).split(FINITE_CHECK_CHUNK))
+        if bad:
+            found.append(f"{key} ({bad} of {tensor.numel()} values)")
+    return sorted(found)
+
+
+def _build_config(layout: CheckpointFormat, folder: Path, config_dict: dict[str, Any],
+                  state_dict: dict[str, torch.Tensor], full_vision_layers: int | None,
+                  vision_overrides: dict[str, Any] | None, config_overrides: dict[str, Any]) -> TagaVLMConfig:
+    """The model config of a checkpoint; a field of the wrong type or value names ``config.json``."""
+    try:
+        if layout is CheckpointFormat.TAGAVLM:
+            return TagaVLMConfig.from_pretrained(str(folder), **config_overrides)
+        if layout is CheckpointFormat.LLAVA_QWEN:
+            return config_from_llava_qwen(config_dict, state_dict, full_vision_layers, vision_overrides,
+                                          **config_overrides)
+        return config_from_hf_onevision(config_dict, **config_overrides)
+    except CheckpointError:
+        raise
+    except (StrictDataclassError, TypeError, ValueError) as error:
+        message = " ".join(str(error).split())
+        raise CheckpointError(f"{folder / CONFIG_FILE}: bad model config: {message}") from None
+
+
 def load_tagavlm(
     path: str | Path,
     torch_dtype: torch.dtype | None = None,
@@ -455,6 +545,7 @@ def load_tagavlm(
     full_vision_layers: int | None = None,
     vision_overrides: dict[str, Any] | None = None,
     allow_unexpected: bool = False,
+    progress: bool = False,
     **config_overrides: Any,
 ) -> tuple[TagaVLMForConditionalGeneration, Any | None]:
     """Load any supported layout as ``TagaVLMForConditionalGeneration``; returns (model in eval mode,
@@ -468,27 +559,34 @@ def load_tagavlm(
     vision_overrides: ``SiglipVisionConfig`` fields for ``llava_qwen`` checkpoints whose tower is not
         a published SigLIP width (e.g. ``{"num_attention_heads": 4}``); shapes give the rest.
     config_overrides: ``TagaVLMConfig`` fields to set (e.g. ``pool_stride=3``, ``star_enabled=False``).
+    progress: a progress bar over the tensors while they are checked (stderr, only on a terminal).
     """
+    if device is not None:
+        check_device(str(device))
     folder = Path(path)
     layout = detect_format(folder)
     if star_init is not None:
         config_overrides["star_init"] = star_init
     config_dict = read_config_dict(folder)
     state_dict = read_state_dict(folder)
+    config = _build_config(layout, folder, config_dict, state_dict, full_vision_layers, vision_overrides,
+                           config_overrides)
     if layout is CheckpointFormat.TAGAVLM:
-        config = TagaVLMConfig.from_pretrained(str(folder), **config_overrides)
         mapped, dropped, unknown = state_dict, [], []
     elif layout is CheckpointFormat.LLAVA_QWEN:
-        config = config_from_llava_qwen(config_dict, state_dict, full_vision_layers, vision_overrides, **config_overrides)
         logger.info("%s: inferred SigLIP config %s", folder, config.vision_config.to_diff_dict())
         mapped, dropped, unknown = map_llava_qwen_state_dict(state_dict, config)
     else:
-        config = config_from_hf_onevision(config_dict, **config_overrides)
         mapped, dropped, unknown = map_hf_onevision_state_dict(state_dict, config)
     if dropped:
         logger.info("%s: not loading %d tensors the model never uses: %s", folder, len(dropped), dropped)
     dtype = torch_dtype if torch_dtype is not None else stored_dtype(mapped)
-    model = TagaVLMForConditionalGeneration._from_config(config, dtype=dtype)
+    try:
+        model = TagaVLMForConditionalGeneration._from_config(config, dtype=dtype)
+    except (ValueError, TypeError, RuntimeError) as error:
+        message = " ".join(str(error).split())
+        raise CheckpointError(f"{folder / CONFIG_FILE}: the config describes a model that cannot be built: "
+                              f"{message}") from None
     load_mapped_state_dict(
         model,
         mapped,
@@ -496,6 +594,7 @@ def load_tagavlm(
         f"{layout.value} checkpoint {folder}",
         allow_missing_star=layout is not CheckpointFormat.TAGAVLM,
         allow_unexpected=allow_unexpected,
+        progress=progress,
     )
     if device is not None:
         model = model.to(device=device)
@@ -512,10 +611,12 @@ def convert_checkpoint(
     src: str | Path, dst: str | Path, max_shard_size: str = "5GB", **load_kwargs: Any
 ) -> CheckpointFormat:
     """Write ``src`` (any supported layout) to ``dst`` in our format (+ its tokenizer); returns the
-    source layout. ``dst`` must not already hold a checkpoint."""
+    source layout. ``dst`` must be a new or empty folder: writing into a used one would mix old and
+    new shards under one index. It is checked before the (possibly long) load."""
     source, target = Path(src), Path(dst)
     if (target / CONFIG_FILE).exists():
         raise CheckpointError(f"{target} already holds a checkpoint ({CONFIG_FILE}); choose an empty folder")
+    check_output_folder(target, "destination", require_empty=True)
     layout = detect_format(source)
     model, tokenizer = load_tagavlm(source, **load_kwargs)
     target.mkdir(parents=True, exist_ok=True)

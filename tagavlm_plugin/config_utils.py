@@ -17,10 +17,12 @@ from typing import Any, Literal, TypeVar, Union, get_args, get_origin, get_type_
 
 import yaml
 
+from .errors import UserInputError
+
 T = TypeVar("T")
 
 
-class ConfigError(ValueError):
+class ConfigError(UserInputError, ValueError):
     """A config value, key or file is wrong; the message names it."""
 
 
@@ -212,3 +214,73 @@ def _deep_merge(a: dict, b: dict) -> dict:
         else:
             out[k] = v
     return out
+
+
+def check_output_folder(path: str | os.PathLike, what: str, require_empty: bool = False) -> Path:
+    """Refuse, before any work is done, an output folder that cannot be written.
+
+    ``path`` may not exist yet (it is not created here); refused are: a path that is a file or lies
+    under a file, a folder (or the nearest existing parent) where no entry can be created (read-only,
+    no permission) and, with ``require_empty``, a folder that already holds anything. ``what`` names
+    the setting in the message (``--output``, ``DST``). Creating and removing a probe folder is the
+    only reliable writability test (``os.access`` says yes to root on a read-only mount).
+    """
+    import tempfile
+
+    target = Path(path)
+    if target.exists() and not target.is_dir():
+        raise ConfigError(f"{what} {target} is a file, not a folder")
+    existing = target
+    while not existing.exists():
+        if existing.parent == existing:
+            break
+        existing = existing.parent
+    if existing != target and not existing.is_dir():
+        raise ConfigError(f"{what} {target} lies under {existing}, which is a file, not a folder")
+    if require_empty and target.is_dir():
+        entries = sorted(p.name for p in target.iterdir())
+        if entries:
+            shown = ", ".join(entries[:3]) + (", ..." if len(entries) > 3 else "")
+            raise ConfigError(f"{what} {target} is not empty ({len(entries)} entries: {shown}); "
+                              "choose a new or empty folder")
+    try:
+        probe = tempfile.mkdtemp(prefix=".tagavlm-write-probe-", dir=existing)
+    except OSError as exc:
+        raise ConfigError(f"{what} {target}: cannot create files in {existing} ({exc.strerror or exc})") from None
+    os.rmdir(probe)
+    return target
+
+
+def check_device(device: str) -> str:
+    """Refuse a torch device this machine does not have, saying which ones it has.
+
+    torch only notices a missing accelerator when a tensor is first moved (``AssertionError: Torch not
+    compiled with CUDA enabled``), i.e. after a checkpoint has been read; this fails first, in words.
+    """
+    import torch
+
+    try:
+        parsed = torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise ConfigError(f"device: {device!r} is not a torch device ({exc})") from None
+    available = ["cpu"]
+    if torch.cuda.is_available():
+        available += [f"cuda:{i}" for i in range(torch.cuda.device_count())]
+    if torch.backends.mps.is_available():
+        available.append("mps")
+    if parsed.type == "cpu":
+        return device
+    if parsed.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count and (parsed.index is None or parsed.index < count):
+            return device
+    elif parsed.type == "mps" and "mps" in available:
+        return device
+    elif parsed.type not in ("cuda", "mps"):
+        return device  # other backends (xpu, ...) report their own errors when used
+    build = f"torch {torch.__version__}" + ("" if torch.backends.cuda.is_built() else ", built without CUDA")
+    raise ConfigError(
+        f"device: {device!r} is not available on this machine ({build}; available: {', '.join(available)}); "
+        "the shipped 0.5B/7B eval configs set device: cuda: on a CPU machine pass "
+        "--set agent_options.device=cpu"
+    )

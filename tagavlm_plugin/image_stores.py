@@ -14,7 +14,8 @@ an adjacent visited node. Harnesses keep them in different layouts:
 
 Every store returns RGB ``PIL.Image.Image`` objects; a missing image raises ``FileNotFoundError``
 naming the file (and, for HDF5, the key), because a silently black picture would train or evaluate
-a model on nothing.
+a model on nothing. A file that is there but cannot be decoded (a corrupt or truncated JPEG/PNG, an
+HDF5 file that is not one, a view array of the wrong dtype) raises :class:`ImageStoreError`, naming it.
 
     store = open_image_store(ImageStoreConfig(kind="views", path="/data/mapgpt_views"))
     pano = store.panorama("17DRP5sb8fy", "10c252c90fa24ef3b698c6f54d984c5c")
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import abc
 import os
+import struct
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -33,6 +35,7 @@ import numpy as np
 from PIL import Image
 
 from .constants import HORIZON_ROW, NUM_VIEWS, VIEWS_PER_ROW
+from .errors import UserInputError
 
 ChannelOrder = Literal["rgb", "bgr-as-stored"]
 """``rgb``: convert the HDF5's BGR arrays to RGB (correct colours). ``bgr-as-stored``: hand the
@@ -58,6 +61,16 @@ SkyboxFaces = Literal["sides", "all"]
 """``sides``: the four side faces (a 360° strip without the floor/ceiling faces); ``all``: the file."""
 
 
+IMAGE_DECODE_ERRORS = (OSError, SyntaxError, ValueError, TypeError, IndexError, EOFError, struct.error,
+                       Image.DecompressionBombError)
+"""What PIL raises for a corrupt or truncated file (``UnidentifiedImageError`` is an ``OSError``;
+its plugins signal bad chunks with ``SyntaxError`` / ``struct.error``)."""
+
+
+class ImageStoreError(UserInputError, ValueError):
+    """An image file or HDF5 entry that exists but cannot be read; the message names the file (and key)."""
+
+
 def _check_view_index(view_index: int) -> int:
     if isinstance(view_index, bool) or not isinstance(view_index, (int, np.integer)):
         raise TypeError(f"view_index must be an integer in [0, {NUM_VIEWS}), got {view_index!r}")
@@ -70,8 +83,12 @@ def _open_rgb(path: Path) -> Image.Image:
     """Load an image file fully (so no file handle stays open) as RGB."""
     if not path.is_file():
         raise FileNotFoundError(f"image file not found: {path}")
-    with Image.open(path) as img:
-        return img.convert("RGB")
+    try:
+        with Image.open(path) as img:
+            return img.convert("RGB")
+    except IMAGE_DECODE_ERRORS as error:
+        message = " ".join(str(error).split()) or type(error).__name__
+        raise ImageStoreError(f"{path}: not a readable image (corrupt or truncated?): {message}") from None
 
 
 class ImageStore(abc.ABC):
@@ -137,7 +154,10 @@ class HDF5ViewStore(_ViewOnlyStore):
                 import h5py
             except ImportError as exc:  # pragma: no cover - depends on the environment
                 raise ImportError("HDF5ViewStore needs h5py: pip install 'tagavlm-plugin[hdf5]'") from exc
-            self._file = h5py.File(self.path, "r")
+            try:
+                self._file = h5py.File(self.path, "r")
+            except OSError as error:
+                raise ImageStoreError(f"{self.path}: not a readable HDF5 file: {error}") from None
             self._pid = os.getpid()
         return self._file
 
@@ -150,11 +170,18 @@ class HDF5ViewStore(_ViewOnlyStore):
             if key not in handle:
                 raise FileNotFoundError(f"HDF5 key {key!r} not found in {self.path}")
             dataset = handle[key]
+            if not hasattr(dataset, "ndim"):
+                raise ImageStoreError(f"HDF5 key {key!r} in {self.path} is a group, not a ({NUM_VIEWS}, H, W, 3) array")
             if dataset.ndim != 4 or dataset.shape[0] != NUM_VIEWS or dataset.shape[-1] != 3:
-                raise ValueError(
+                raise ImageStoreError(
                     f"HDF5 key {key!r} in {self.path} has shape {dataset.shape}; expected ({NUM_VIEWS}, H, W, 3)"
                 )
-            array = np.asarray(dataset[index], dtype=np.uint8)  # (H, W, 3)
+            if dataset.dtype != np.uint8:  # a cast would silently wrap or truncate other dtypes
+                raise ImageStoreError(f"HDF5 key {key!r} in {self.path} holds {dataset.dtype}, not uint8 pixels")
+            try:
+                array = np.asarray(dataset[index])  # (H, W, 3)
+            except OSError as error:
+                raise ImageStoreError(f"HDF5 key {key!r} in {self.path} cannot be read: {error}") from None
         if self.channel_order == "rgb":
             array = array[..., ::-1]  # BGR -> RGB
         return np.ascontiguousarray(array)

@@ -8,10 +8,12 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+import traceback
 from collections.abc import Sequence
 
-from tagavlm_plugin.config_utils import ConfigError
+from tagavlm_plugin.errors import is_user_error, user_message
 
 SUBCOMMANDS = (
     "harness_adapters.builtin.evaluate:add_parser",  # eval
@@ -26,6 +28,14 @@ SUBCOMMANDS = (
 )
 EXIT_USAGE = 2
 """Exit status for a bad config, flag or file (argparse's convention)."""
+EXIT_BUG = 1
+"""Exit status for an unexpected exception (printed with its traceback: a bug to report)."""
+EXIT_BROKEN_PIPE = 141
+"""128 + SIGPIPE: what a shell reports for a tool whose reader (``| head``) went away."""
+EXIT_INTERRUPTED = 130
+"""128 + SIGINT: Ctrl-C, reported without a traceback."""
+BUG_REPORT_LINE = ("tagavlm {command}: internal error (a bug, not your input): please report it with the "
+                   "command line and the traceback above")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,13 +48,42 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _silence_stdout() -> None:
+    """Point stdout at /dev/null so the interpreter's final flush cannot raise again."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # an in-memory stream (tests): nothing to redirect
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, fd)
+    os.close(devnull)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of ``tagavlm``; config and data errors print one line and exit with 2."""
+    """Entry point of ``tagavlm``.
+
+    A user error (:func:`tagavlm_plugin.errors.is_user_error`: a bad config, flag or file) prints
+    ``tagavlm <cmd>: error: ...`` and exits with 2; any other exception is a bug: its traceback and a
+    line asking to report it, exit 1. A reader that closes stdout early (``| head``) ends the command
+    quietly, like other command-line tools.
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return int(args.func(args) or 0)
-    except (ConfigError, FileNotFoundError, ValueError) as exc:
-        print(f"tagavlm {args.command}: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+        code = int(args.func(args) or 0)
+        sys.stdout.flush()
+        return code
+    except BrokenPipeError:
+        _silence_stdout()
+        return EXIT_BROKEN_PIPE
+    except KeyboardInterrupt:
+        print(f"tagavlm {args.command}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Exception as exc:  # noqa: BLE001 - the one place that decides user error vs. bug
+        if is_user_error(exc):
+            print(f"tagavlm {args.command}: error: {user_message(exc)}", file=sys.stderr)
+            return EXIT_USAGE
+        traceback.print_exc(file=sys.stderr)
+        print(BUG_REPORT_LINE.format(command=args.command), file=sys.stderr)
+        return EXIT_BUG
 

@@ -1,12 +1,14 @@
 """The ``tagavlm convert`` subcommand: write any supported checkpoint in TagaVLM's own format.
 
     tagavlm convert SRC DST [--dtype bfloat16] [--star-init zero|normal] [--full-vision-layers N]
-                         [--vision-num-heads N] [--allow-unexpected]
+                         [--vision-num-heads N] [--allow-unexpected] [--no-progress]
 
 SRC is a folder holding the authors' TagaVLM / LLaVA-NeXT ``llava_qwen`` checkpoint, a
 LLaVA-OneVision base in the same layout, a transformers ``LlavaOnevisionForConditionalGeneration``
 checkpoint, or one of ours; DST (new or empty) receives ``config.json``, safetensors shards and the
-tokenizer, loadable with ``TagaVLMForConditionalGeneration.from_pretrained(DST)``.
+tokenizer, loadable with ``TagaVLMForConditionalGeneration.from_pretrained(DST)``. A DST that is not
+empty, is a file or cannot be written is refused before SRC is read; so are tensors holding NaN/inf
+or integers where the model has floats.
 """
 from __future__ import annotations
 
@@ -43,6 +45,8 @@ def add_convert_command(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--allow-unexpected", action="store_true", help="warn about unknown source tensors instead of failing"
     )
+    parser.add_argument("--no-progress", action="store_true",
+                        help="no progress bar over the tensors (it is shown only on a terminal anyway)")
     parser.set_defaults(func=run_convert)
 
 
@@ -60,6 +64,7 @@ def run_convert(args: argparse.Namespace) -> int:
         full_vision_layers=args.full_vision_layers,
         vision_overrides={"num_attention_heads": args.vision_num_heads} if args.vision_num_heads else None,
         allow_unexpected=args.allow_unexpected,
+        progress=not args.no_progress,
     )
     print(f"converted {layout.value} checkpoint {args.src} -> {args.dst}")
     return 0

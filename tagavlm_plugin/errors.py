@@ -1,0 +1,74 @@
+"""The project's error contract: which exceptions are the user's to fix and which are our bugs.
+
+A :class:`UserInputError` (``ConfigError``, ``CheckpointError``, ``ImageStoreError`` and the
+harness's data errors subclass it) is a bad config, flag or file; its message names the file or field
+and the ``tagavlm`` CLI prints it as one line (``tagavlm <cmd>: error: ...``, exit 2). Anything else
+that escapes a command is a bug: the CLI prints the traceback and asks for a report (exit 1), so a
+traceback in a test means a bug, never a bad input.
+
+:func:`is_user_error` also accepts the plain ``ValueError`` / ``FileNotFoundError`` / ... that our
+own modules raise on purpose (a ``raise`` statement in ``tagavlm_plugin`` or ``harness_adapters``),
+and any ``OSError`` the operating system raised for a named file (a read-only folder, a path under a
+file, a full disk): those are the user's environment, not our code. The same types raised *inside* a
+library (torch, numpy, PIL) without our code translating them stay bugs: they need a domain error.
+"""
+from __future__ import annotations
+
+import linecache
+from pathlib import Path
+from types import TracebackType
+
+OWN_PACKAGES = ("tagavlm_plugin", "harness_adapters")
+"""Top-level packages whose deliberate ``raise`` of a plain built-in error is a user error."""
+
+DELIBERATE_TYPES = (ValueError, LookupError, TypeError, OSError, ImportError)
+"""Built-in error types our modules raise on purpose with a message for the user (a missing file,
+a bad value, an optional dependency that is not installed)."""
+
+
+class UserInputError(Exception):
+    """Bad input (config value, flag, file): the message names it; the CLI prints one line, exit 2."""
+
+
+def _own_roots() -> tuple[Path, ...]:
+    return tuple(Path(__file__).resolve().parent.parent / name for name in OWN_PACKAGES)
+
+
+def _innermost(tb: TracebackType | None) -> TracebackType | None:
+    while tb is not None and tb.tb_next is not None:
+        tb = tb.tb_next
+    return tb
+
+
+def raised_deliberately(exc: BaseException) -> bool:
+    """True when ``exc`` left a ``raise`` statement of our own packages (not a library, not a
+    failing expression such as ``d[key]`` in our code)."""
+    tb = _innermost(exc.__traceback__)
+    if tb is None:
+        return False
+    filename = Path(tb.tb_frame.f_code.co_filename).resolve()
+    if not any(filename.is_relative_to(root) for root in _own_roots()):
+        return False
+    return linecache.getline(str(filename), tb.tb_lineno).lstrip().startswith("raise ")
+
+
+def is_os_refusal(exc: BaseException) -> bool:
+    """An ``OSError`` raised by the operating system for a named file (errno and filename set)."""
+    return isinstance(exc, OSError) and exc.errno is not None and exc.filename is not None
+
+
+def is_user_error(exc: BaseException) -> bool:
+    """Whether ``exc`` is the user's to fix (one line, exit 2) rather than a bug (traceback, exit 1)."""
+    if isinstance(exc, UserInputError) or is_os_refusal(exc):
+        return True
+    return isinstance(exc, DELIBERATE_TYPES) and raised_deliberately(exc)
+
+
+def user_message(exc: BaseException) -> str:
+    """The one-line text of a user error (``KeyError`` quotes its argument; an OS error names its file)."""
+    if is_os_refusal(exc) and not raised_deliberately(exc):
+        target = f"{exc.filename} -> {exc.filename2}" if getattr(exc, "filename2", None) else str(exc.filename)
+        return f"{target}: {exc.strerror or exc}"
+    if isinstance(exc, KeyError) and len(exc.args) == 1:
+        return str(exc.args[0])
+    return str(exc).strip() or type(exc).__name__
