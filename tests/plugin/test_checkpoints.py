@@ -21,6 +21,7 @@ from tagavlm_plugin.checkpoints import (
     detect_format,
     load_tagavlm,
 )
+from tagavlm_plugin.config_utils import ConfigError
 from tagavlm_plugin.modeling import TagaVLMForConditionalGeneration, position_ids_from_mask
 from tagavlm_plugin.presets import TINY_IMAGE_TOKEN_ID, tiny_config, tiny_tokenizer
 
@@ -373,3 +374,111 @@ def test_unknown_layout_is_named(tmp_path):
     (tmp_path / "config.json").write_text(json.dumps({"model_type": "bert", "architectures": ["BertModel"]}))
     with pytest.raises(CheckpointError, match="unknown checkpoint layout.*'bert'"):
         load_tagavlm(tmp_path)
+
+
+# --- (e) bad files: every refusal names the file / tensor / field ----------------------------------
+
+
+def saved(folder: Path, **overrides) -> Path:
+    build(**overrides).save_pretrained(folder)
+    return folder
+
+
+def rewrite_tensors(folder: Path, edit) -> None:
+    from safetensors.torch import load_file
+
+    tensors = load_file(folder / "model.safetensors")
+    edit(tensors)
+    save_file(tensors, folder / "model.safetensors", metadata={"format": "pt"})
+
+
+def test_garbage_and_truncated_safetensors_are_named(tmp_path):
+    folder = saved(tmp_path / "ckpt")
+    weights = folder / "model.safetensors"
+    good = weights.read_bytes()
+    for bad in (b"not a safetensors file" * 4, good[:1000], good[:-1000]):
+        weights.write_bytes(bad)
+        with pytest.raises(CheckpointError, match=r"model\.safetensors is not a readable safetensors file"):
+            load_tagavlm(folder)
+
+
+def test_non_json_shard_index_and_tokenizer_are_named(tmp_path):
+    folder = saved(tmp_path / "ckpt")
+    index = folder / "model.safetensors.index.json"
+    index.write_text("{oops", encoding="utf-8")
+    with pytest.raises(CheckpointError, match=r"model\.safetensors\.index\.json is not valid JSON"):
+        load_tagavlm(folder)
+    index.write_text(json.dumps({"weight_map": {"lm_head.weight": "../elsewhere.safetensors"}}), encoding="utf-8")
+    with pytest.raises(CheckpointError, match="not file names"):
+        load_tagavlm(folder)
+    index.unlink()
+    (folder / "tokenizer.json").write_bytes(b"\xff\xfe garbage")
+    with pytest.raises(CheckpointError, match=r"tokenizer\.json is not valid JSON"):
+        load_tagavlm(folder)
+    (folder / "tokenizer.json").write_text(json.dumps({"version": "1.0"}), encoding="utf-8")
+    with pytest.raises(CheckpointError, match="tokenizer files in .* cannot be loaded"):
+        load_tagavlm(folder)
+
+
+@pytest.mark.parametrize("edit, match", [
+    (lambda c: c["text_config"].update(hidden_size="big"), r"config\.json: bad model config: .*'hidden_size' expected int"),
+    (lambda c: c.update(vision_config=[1, 2]), r"config\.json: vision_config must be a JSON object"),
+    (lambda c: c["text_config"].update(hidden_size=-4), r"config\.json: the config describes a model that cannot be built"),
+])
+def test_config_field_of_the_wrong_type_or_value_names_config_json(tmp_path, edit, match):
+    folder = saved(tmp_path / "ckpt")
+    config = json.loads((folder / "config.json").read_text())
+    edit(config)
+    (folder / "config.json").write_text(json.dumps(config))
+    with pytest.raises(CheckpointError, match=match):
+        load_tagavlm(folder)
+
+
+def test_integer_and_non_finite_tensors_are_refused_naming_them(tmp_path):
+    folder = saved(tmp_path / "ckpt")
+    norm = "model.language_model.norm.weight"
+
+    def poison(tensors):
+        tensors[norm] = tensors[norm].clone()
+        tensors[norm][0], tensors[norm][1] = float("nan"), float("inf")
+        tensors["lm_head.weight"] = tensors["lm_head.weight"].long()
+
+    rewrite_tensors(folder, poison)
+    with pytest.raises(CheckpointError) as info:
+        load_tagavlm(folder)
+    message = str(info.value)
+    assert "non-float tensors where the model holds floats (1): ['lm_head.weight: int64']" in message
+    assert f"tensors with NaN or inf values (1): ['{norm} (2 of " in message
+
+
+def _used_folder(dst: Path) -> Path:
+    dst.mkdir()
+    (dst / "old_shard.safetensors").write_bytes(b"x")
+    return dst
+
+
+def _a_file(dst: Path) -> Path:
+    dst.write_text("a file")
+    return dst
+
+
+@pytest.mark.parametrize("make_dst, match", [
+    (_used_folder, r"destination .*dst is not empty \(1 entries: old_shard.safetensors\)"),
+    (_a_file, "destination .*dst is a file, not a folder"),
+    (lambda dst: _a_file(dst) / "sub", "destination .*sub lies under .*dst, which is a file"),
+])
+def test_convert_refuses_a_used_or_impossible_destination_before_loading(tmp_path, make_dst, match):
+    source = saved(tmp_path / "src")
+    dst = make_dst(tmp_path / "dst")
+    before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    with pytest.raises(ConfigError, match=match):
+        convert_checkpoint(source, dst)
+    assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_unavailable_device_is_refused_before_the_weights_are_read(tmp_path):
+    folder = saved(tmp_path / "ckpt")
+    (folder / "model.safetensors").write_bytes(b"never read")
+    with pytest.raises(ConfigError, match=r"device: 'cuda' is not available .*available: cpu.*agent_options\.device=cpu"):
+        load_tagavlm(folder, device="cuda")
