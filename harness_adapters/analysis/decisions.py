@@ -125,8 +125,13 @@ def check_modes(modes: Iterable[str]) -> list[str]:
 def probe_decisions(model: Any, tokenizer: Any, image_store: Any, sap_paths: Sequence[str | Path], split: str,
                     prompt_config: Any = None, max_samples: int = 300, modes: Iterable[str] = DEFAULT_MODES,
                     rooms: dict[tuple[str, str], int] | None = None, seed: int = 0,
-                    rows_per_forward: int = 32) -> DecisionReport:
-    """Accuracy of ``model`` on up to ``max_samples`` SAP samples drawn (seeded) from ``sap_paths``."""
+                    rows_per_forward: int = 32, progress: bool = False) -> DecisionReport:
+    """Accuracy of ``model`` on up to ``max_samples`` SAP samples drawn (seeded) from ``sap_paths``.
+
+    ``progress``: a progress bar over the samples (stderr, shown only when it is a terminal).
+    """
+    from tqdm.auto import tqdm
+
     from tagavlm_plugin.training.collator import SapCollator
     from tagavlm_plugin.training.dataset import SapDataset
 
@@ -142,7 +147,7 @@ def probe_decisions(model: Any, tokenizer: Any, image_store: Any, sap_paths: Seq
         chosen = order[:max_samples]
         report = DecisionReport(split=split, samples=len(chosen),
                                 counts={m: {k: DecisionCounts() for k in KINDS} for m in modes})
-        for index in chosen:
+        for index in tqdm(chosen, desc="decisions", unit="sample", disable=None if progress else True):
             example = dataset[index]
             prompt = example.prompt
             targets = list(prompt.valid_targets.values())  # stop (None) first
@@ -177,9 +182,10 @@ def probe_decisions(model: Any, tokenizer: Any, image_store: Any, sap_paths: Seq
 
 def probe_checkpoint(checkpoint: str | Path, data_dir: str | Path, split: str, image_store_config: Any,
                      prompt_config: Any = None, max_instructions: int | None = 150, max_samples: int = 300,
-                     modes: Iterable[str] = DEFAULT_MODES, work_dir: str | Path | None = None, seed: int = 0) -> DecisionReport:
+                     modes: Iterable[str] = DEFAULT_MODES, work_dir: str | Path | None = None, seed: int = 0,
+                     progress: bool = False) -> DecisionReport:
     """Build SAP samples of ``split`` of ``data_dir`` (first ``max_instructions``) into ``work_dir``
-    (default: a temporary folder) and probe ``checkpoint`` on them."""
+    (default: a temporary folder) and probe ``checkpoint`` on them (``progress``: a bar over them)."""
     import tempfile
 
     import torch
@@ -197,7 +203,7 @@ def probe_checkpoint(checkpoint: str | Path, data_dir: str | Path, split: str, i
                   folder)
         try:
             return probe_decisions(model, tokenizer, store, [folder], split, prompt_config, max_samples, modes,
-                                   rooms=room_lookup(data_dir), seed=seed)
+                                   rooms=room_lookup(data_dir), seed=seed, progress=progress)
         finally:
             store.close()
 

@@ -460,10 +460,18 @@ def plot_results(
     episodes: int | None = None,
     split: str | None = None,
     instr_ids: Sequence[str] | None = None,
+    progress: bool = False,
 ) -> list[Path]:
-    """Write ``{output}/{instr_id}.png`` for the chosen episodes of a results file; returns the paths."""
+    """Write ``{output}/{instr_id}.png`` for the chosen episodes of a results file; returns the paths.
+
+    ``progress``: a progress bar over the maps (stderr, shown only when it is a terminal): one map
+    takes about a second.
+    """
+    from tqdm.auto import tqdm
+
     out = Path(output)
     written = []
-    for episode in episode_maps_from_results(results_path, data_dir, episodes, split, instr_ids):
+    maps = episode_maps_from_results(results_path, data_dir, episodes, split, instr_ids)
+    for episode in tqdm(maps, desc="episode maps", unit="map", disable=None if progress else True):
         written.append(plot_episode_map(episode, out / f"{episode.instr_id}.png"))
     return written

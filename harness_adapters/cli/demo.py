@@ -1,21 +1,43 @@
 """The ``tagavlm demo``, ``plot``, ``decisions`` and ``outcomes`` subcommands (registered by ``harness_adapters.cli``).
 
     tagavlm demo [--config eval_configs/demo.yaml] [--set key=value ...] [--cache DIR] [--output DIR] [--retrain]
-    tagavlm plot --results RUN/results.jsonl --data-dir DIR --output OUT [--episodes N] [--split S]
+    tagavlm plot --results RUN/results.jsonl --data-dir DIR --output OUT [--episodes N|all] [--split S]
     tagavlm decisions --checkpoint CKPT --data-dir DIR [--split S] [--samples N] [--output F]
     tagavlm outcomes --results RUN/results.jsonl [--results ...] --data-dir DIR [--output F]
 
 ``demo`` runs the embedded end-to-end demo (synthetic world → SAP samples → tiny TagaVLM training
 → evaluation next to the baselines → report folder); ``plot`` draws the top-down episode maps
 of any results file written by the built-in harness, real R2R included.
+
+Bad input raises a ``ConfigError`` (or another user error): ``harness_adapters.cli.main`` prints it
+as one ``tagavlm <cmd>: error: ...`` line with exit 2. Long loops show a progress bar on stderr when
+it is a terminal (``--no-progress`` hides it).
 """
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 from harness_adapters.analysis.decisions import DEFAULT_MODES, MODES
+from tagavlm_plugin.config_utils import ConfigError, check_output_folder
+from tagavlm_plugin.errors import raised_deliberately
+
+DEFAULT_PLOT_EPISODES = 5
+"""``tagavlm plot`` draws this many maps unless told otherwise: one takes about a second (50 took 47 s)."""
+ALL_EPISODES = "all"
+
+
+def _episode_count(text: str) -> int | None:
+    """``--episodes``: a positive count, or ``all`` (None: every episode)."""
+    if text.strip().lower() == ALL_EPISODES:
+        return None
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 1 or '{ALL_EPISODES}', got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a number >= 1 or '{ALL_EPISODES}', got {value}")
+    return value
 
 
 def add_plot_command(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -30,28 +52,37 @@ def add_plot_command(subparsers: argparse._SubParsersAction) -> argparse.Argumen
     parser.add_argument("--data-dir", required=True, type=Path,
                         help="folder with r2r/ (annotations, for the ground truth) and connectivity/")
     parser.add_argument("--output", required=True, type=Path, help="folder for the PNG files")
-    parser.add_argument("--episodes", type=int, default=None, help="plot the first N episodes (default: all)")
+    parser.add_argument("--episodes", type=_episode_count, default=DEFAULT_PLOT_EPISODES,
+                        help=f"plot the first N episodes, or '{ALL_EPISODES}' (default: {DEFAULT_PLOT_EPISODES})")
     parser.add_argument("--split", default=None,
                         help="annotation split of the episodes (default: search every R2R_*.json)")
     parser.add_argument("--instr-id", action="append", default=None, dest="instr_ids",
                         help="plot this episode (repeatable); overrides --episodes")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=run_plot_command)
     return parser
+
+
+def _missing_field(exc: KeyError, path: Path) -> Exception:
+    """A record of a results file without a field the command needs (``record["path"]``); a KeyError
+    raised on purpose (its message names the episode) is passed on as it is."""
+    if raised_deliberately(exc):
+        return exc
+    return ConfigError(f"{path}: a record has no field {exc.args[0]!r}" if exc.args else f"{path}: {exc}")
 
 
 def run_plot_command(args: argparse.Namespace) -> int:
     from harness_adapters.analysis.plotting import plot_results
 
-    if args.episodes is not None and args.episodes < 1:
-        print(f"tagavlm plot: --episodes must be >= 1, got {args.episodes}", file=sys.stderr)
-        return 2
+    check_output_folder(args.output, "--output")
     try:
         written = plot_results(args.results, args.data_dir, args.output, episodes=args.episodes,
-                               split=args.split, instr_ids=args.instr_ids)
-    except (FileNotFoundError, KeyError, ValueError, ImportError) as exc:
-        print(f"tagavlm plot: {exc}", file=sys.stderr)
-        return 2
-    print(f"wrote {len(written)} episode map(s) to {args.output}")
+                               split=args.split, instr_ids=args.instr_ids, progress=not args.no_progress)
+    except KeyError as exc:
+        raise _missing_field(exc, args.results) from None
+    capped = args.instr_ids is None and args.episodes is not None and len(written) == args.episodes
+    hint = f" (the first {args.episodes}; --episodes {ALL_EPISODES} draws every episode)" if capped else ""
+    print(f"wrote {len(written)} episode map(s) to {args.output}{hint}")
     return 0
 
 
@@ -128,6 +159,7 @@ def add_decisions_command(subparsers: argparse._SubParsersAction) -> argparse.Ar
                         help="override a field of that config, e.g. --set prompt.layout=images_first")
     parser.add_argument("--output", type=Path, default=None, help="also write the report as JSON here")
     parser.add_argument("--seed", type=int, default=0, help="seed of the sample draw")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=run_decisions_command)
     return parser
 
@@ -138,16 +170,15 @@ def run_decisions_command(args: argparse.Namespace) -> int:
     from tagavlm_plugin.image_stores import ImageStoreConfig
 
     if args.samples < 1 or args.max_instructions < 1:
-        print("tagavlm decisions: --samples and --max-instructions must be >= 1", file=sys.stderr)
-        return 2
+        raise ConfigError("--samples and --max-instructions must be >= 1")
     if not (args.checkpoint / "config.json").is_file():
-        print(f"tagavlm decisions: no checkpoint (config.json) in {args.checkpoint}", file=sys.stderr)
-        return 2
+        raise ConfigError(f"no checkpoint (config.json) in {args.checkpoint}")
     try:
         modes = check_modes(m.strip() for m in args.modes.split(",") if m.strip())
     except ValueError as exc:
-        print(f"tagavlm decisions: --{exc}", file=sys.stderr)
-        return 2
+        raise ConfigError(f"--{exc}") from None
+    if args.output is not None:
+        check_output_folder(args.output.parent, "--output")
     cfg = load_demo_config(args.config, args.overrides)
     if args.image_store_kind is not None:
         store = ImageStoreConfig(kind=args.image_store_kind, path=args.image_store_path, views_path=args.views_path,
@@ -157,12 +188,10 @@ def run_decisions_command(args: argparse.Namespace) -> int:
 
         store = load_world(args.data_dir).image_store_config(cache_size=4096)
     else:
-        print(f"tagavlm decisions: {args.data_dir} is not a synthetic world; give --image-store-kind and "
-              "--image-store-path", file=sys.stderr)
-        return 2
+        raise ConfigError(f"{args.data_dir} is not a synthetic world; give --image-store-kind and --image-store-path")
     report = probe_checkpoint(args.checkpoint, args.data_dir, args.split, store, cfg.prompt,
                               max_instructions=args.max_instructions, max_samples=args.samples, modes=modes,
-                              seed=args.seed)
+                              seed=args.seed, progress=not args.no_progress)
     print(report.markdown())
     if args.output is not None:
         _write_json_report(args.output, report.to_json())
@@ -195,15 +224,15 @@ def run_outcomes_command(args: argparse.Namespace) -> int:
 
     names = args.names or [path.parent.name or str(path) for path in args.results]
     if len(names) != len(args.results):
-        print(f"tagavlm outcomes: {len(names)} --name for {len(args.results)} --results", file=sys.stderr)
-        return 2
+        raise ConfigError(f"{len(names)} --name for {len(args.results)} --results")
+    if args.output is not None:
+        check_output_folder(args.output.parent, "--output")
     reports = []
     for name, path in zip(names, args.results):
         try:
             reports.append((name, episode_outcomes(path, args.data_dir, split=args.split)))
-        except (FileNotFoundError, KeyError, ValueError) as exc:
-            print(f"tagavlm outcomes: {exc}", file=sys.stderr)
-            return 2
+        except KeyError as exc:
+            raise _missing_field(exc, path) from None
     print(markdown(reports))
     if args.output is not None:
         _write_json_report(args.output, {name: rep.to_json() for name, rep in reports})

@@ -1,10 +1,14 @@
 """The CLI's error contract: a user error is one line and exit 2, anything else a traceback (a bug).
 
-Also: a reader that closes stdout early (``tagavlm ... | head``) ends the command quietly.
+Also: a reader that closes stdout early (``tagavlm ... | head``) ends the command quietly, and
+``tagavlm plot`` draws a handful of maps by default, refuses an impossible ``--output`` before
+drawing, and shows its progress bar only on a terminal.
 """
 from __future__ import annotations
 
+import contextlib
 import errno
+import io
 import json
 import os
 import subprocess
@@ -14,7 +18,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from harness_adapters.analysis import plotting
 from harness_adapters.cli import BUG_REPORT_LINE, EXIT_BROKEN_PIPE, EXIT_BUG, list_adapters
+from harness_adapters.cli.demo import DEFAULT_PLOT_EPISODES
+from harness_adapters.synthetic import WorldConfig, generate_world
 from tagavlm_plugin.checkpoints import CheckpointError
 from tagavlm_plugin.config_utils import ConfigError
 from tagavlm_plugin.errors import UserInputError, is_user_error, user_message
@@ -87,3 +94,103 @@ def test_stdout_closed_early_exits_quietly():
 @pytest.mark.parametrize("argv", [["plot", "--help"], ["convert", "--help"], ["decisions", "--help"]])
 def test_help_still_exits_0(argv):
     assert run_cli(argv).returncode == 0
+
+
+# --- tagavlm plot: default episode count, --episodes all, destination, progress bar -------------------
+
+PLOT_WORLD = WorldConfig(seed=3, seen_houses=1, unseen_houses=1, train_paths_per_house=3, val_paths_per_house=1)
+
+
+@pytest.fixture(scope="module")
+def plot_inputs(tmp_path_factory):
+    """A synthetic world without pictures and a results file with one record per instruction."""
+    root = tmp_path_factory.mktemp("plot")
+    world = root / "world"
+    generate_world(world, PLOT_WORLD, images=False)
+    items = json.loads((world / "r2r" / "R2R_train.json").read_text())
+    records = [{"instr_id": f"{it['path_id']}_{k}", "scan": it["scan"], "trajectory": [[vp] for vp in it["path"]],
+                "metrics": {"success": 1.0, "nav_error": 0.0}}
+               for it in items for k in range(len(it["instructions"]))]
+    assert len(records) > DEFAULT_PLOT_EPISODES + 1
+    results = root / "results.jsonl"
+    results.write_text("".join(json.dumps(r) + "\n" for r in records))
+    return world, results, len(records)
+
+
+@pytest.fixture
+def quick_maps(monkeypatch):
+    """Drawing is not what these tests check: an empty file per map keeps them fast."""
+    def touch(episode, out_path, dpi=plotting.DEFAULT_DPI):
+        Path(out_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(out_path).write_bytes(b"")
+        return Path(out_path)
+
+    monkeypatch.setattr(plotting, "plot_episode_map", touch)
+
+
+def test_plot_draws_a_handful_by_default_and_every_episode_with_all(plot_inputs, quick_maps, tmp_path):
+    world, results, total = plot_inputs
+    base = ["plot", "--results", results, "--data-dir", world, "--split", "train", "--no-progress"]
+    run = run_cli(base + ["--output", tmp_path / "default"])
+    assert run.returncode == 0, run.stderr
+    assert len(list((tmp_path / "default").iterdir())) == DEFAULT_PLOT_EPISODES
+    assert f"(the first {DEFAULT_PLOT_EPISODES}; --episodes all draws every episode)" in run.stdout
+    run = run_cli(base + ["--output", tmp_path / "all", "--episodes", "all"])
+    assert run.returncode == 0, run.stderr
+    assert len(list((tmp_path / "all").iterdir())) == total and "--episodes all" not in run.stdout
+    assert run_cli(base + ["--output", tmp_path / "two", "--episodes", "2"]).returncode == 0
+    assert len(list((tmp_path / "two").iterdir())) == 2
+
+
+@pytest.mark.parametrize("value", ["0", "-3", "many"])
+def test_plot_episodes_must_be_a_count_or_all(plot_inputs, tmp_path, value):
+    world, results, _ = plot_inputs
+    expect_refusal(["plot", "--results", results, "--data-dir", world, "--output", tmp_path / "maps",
+                    "--episodes", value], names=["--episodes", "'all'"], protect=[results])
+
+
+def test_plot_refuses_an_output_that_is_or_lies_under_a_file(plot_inputs, tmp_path):
+    world, results, _ = plot_inputs
+    blocker = tmp_path / "maps.png"
+    blocker.write_bytes(b"not a folder")
+    for output in (blocker, blocker / "sub"):
+        expect_refusal(["plot", "--results", results, "--data-dir", world, "--output", output],
+                       names=[str(output), "is a file"] if output == blocker else [str(output), "lies under"],
+                       protect=[results, blocker])
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root may write into a read-only folder")
+def test_plot_refuses_a_read_only_output(plot_inputs, tmp_path):
+    world, results, _ = plot_inputs
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o555)
+    try:
+        expect_refusal(["plot", "--results", results, "--data-dir", world, "--output", locked / "maps"],
+                       names=[str(locked), "cannot create files"], protect=[results])
+    finally:
+        locked.chmod(0o755)
+
+
+def test_plot_refuses_an_output_the_os_will_not_create(plot_inputs):
+    world, results, _ = plot_inputs
+    system = Path("/sys")  # sysfs: no new entries, not even for root
+    if not system.is_dir():
+        pytest.skip("no /sys")
+    expect_refusal(["plot", "--results", results, "--data-dir", world, "--output", system / "tagavlm_maps"],
+                   names=[str(system / "tagavlm_maps"), "cannot create files"], protect=[results])
+
+
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+@pytest.mark.parametrize("stream, shown", [(_Terminal, True), (io.StringIO, False)])
+def test_progress_bar_only_on_a_terminal(plot_inputs, quick_maps, tmp_path, stream, shown):
+    world, results, _ = plot_inputs
+    err = stream()
+    with contextlib.redirect_stderr(err):
+        plotting.plot_results(results, world, tmp_path / "maps", episodes=3, split="train", progress=True)
+    assert ("episode maps" in err.getvalue()) is shown
+    assert "3/3" in err.getvalue() if shown else err.getvalue() == ""
