@@ -48,7 +48,7 @@ def run_build_sap_command(args: argparse.Namespace) -> int:
     )
 
     if len(args.aug) != len(args.aug_connectivity):
-        print(f"tagavlm build-sap: {len(args.aug)} --aug file(s) but {len(args.aug_connectivity)} "
+        print(f"tagavlm build-sap: error: {len(args.aug)} --aug file(s) but {len(args.aug_connectivity)} "
               "--aug-connectivity folder(s); give one folder per file", file=sys.stderr)
         return 2
     try:
@@ -57,7 +57,7 @@ def run_build_sap_command(args: argparse.Namespace) -> int:
                     for i, (file, conn) in enumerate(zip(args.aug, args.aug_connectivity))]
         config = SapBuildConfig(sources=tuple(sources), max_instructions=args.max_instructions)
     except (FileNotFoundError, ValueError) as exc:
-        print(f"tagavlm build-sap: {exc}", file=sys.stderr)
+        print(f"tagavlm build-sap: error: {exc}", file=sys.stderr)
         return 2
     bar = None
     progress: Callable[[int, int], None] | None = None
@@ -72,7 +72,7 @@ def run_build_sap_command(args: argparse.Namespace) -> int:
     try:
         report = build_sap(config, args.output, progress=progress)
     except (FileNotFoundError, ValueError) as exc:
-        print(f"tagavlm build-sap: {exc}", file=sys.stderr)
+        print(f"tagavlm build-sap: error: {exc}", file=sys.stderr)
         return 2
     finally:
         if bar is not None:
@@ -141,14 +141,14 @@ def run_train_command(args: argparse.Namespace) -> int:
         config = load_config(TrainConfig, args.config, args.overrides)
         validate = make_validation_callback(config, args.data_dir)
     except (ConfigError, ValueError, FileNotFoundError) as exc:
-        print(f"tagavlm train: {exc}", file=sys.stderr)
+        print(f"tagavlm train: error: {exc}", file=sys.stderr)
         return 2
     recipe = SapRecipe(config, validate=validate)
     try:
         recipe.setup()
         recipe.train()
     except ConfigError as exc:
-        print(f"tagavlm train: {exc}", file=sys.stderr)
+        print(f"tagavlm train: error: {exc}", file=sys.stderr)
         return 2
     finally:
         recipe.cleanup()

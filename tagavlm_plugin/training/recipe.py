@@ -424,9 +424,12 @@ class SapRecipe:
         if cfg.logging.progress_bar and acc.is_main_process:
             from tqdm import tqdm
 
-            bar = tqdm(total=cfg.max_steps, initial=self.state.step, unit="step", desc="train", dynamic_ncols=True)
+            # disable=None: the bar (steps, loss, samples/s, ETA) is drawn only when stderr is a terminal
+            bar = tqdm(total=cfg.max_steps, initial=self.state.step, unit="step", desc="train", dynamic_ncols=True,
+                       disable=None)
         window_loss = window_tokens = 0.0
         window_samples, window_start = 0, time.perf_counter()
+        run_samples, run_start = 0, window_start
         pending = self._submit(self.state.step)
         self.model.train()
         while self.state.step < cfg.max_steps:
@@ -461,9 +464,12 @@ class SapRecipe:
             window_loss += total_loss
             window_tokens += global_tokens
             window_samples += cfg.batch.effective_batch_size
+            run_samples += cfg.batch.effective_batch_size
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(loss=f"{total_loss / max(global_tokens, 1.0):.4f}")
+                run_elapsed = time.perf_counter() - run_start
+                bar.set_postfix(loss=f"{total_loss / max(global_tokens, 1.0):.4f}",
+                                samples_per_s=f"{run_samples / run_elapsed:.1f}" if run_elapsed > 0 else "-")
             done = self.state.step == cfg.max_steps
             if self.state.step % cfg.logging.log_every_steps == 0 or done:
                 elapsed = time.perf_counter() - window_start
