@@ -222,10 +222,9 @@ def load_tokenizer(path: str | Path) -> Any | None:
     # comes from tokenizer_config.json.
     try:
         return AutoTokenizer.from_pretrained(str(folder), local_files_only=True, config=PreTrainedConfig())
-    except Exception as error:  # noqa: BLE001 - any failure here is a bad tokenizer file; re-raised naming the folder
-        message = " ".join(str(error).split())
-        raise CheckpointError(f"the tokenizer files in {folder} cannot be loaded: {type(error).__name__}: {message}") \
-            from None
+    except Exception as error:  # noqa: BLE001 - any failure here is a bad tokenizer file; named below
+        message = f"{type(error).__name__}: {' '.join(str(error).split())}"
+        raise CheckpointError(f"the tokenizer files in {folder} cannot be loaded: {message}") from None
 
 
 # --- llava_qwen (authors' TagaVLM, LLaVA-OneVision base) ----------------------------------------

@@ -188,7 +188,8 @@ def run_decisions_command(args: argparse.Namespace) -> int:
 
         store = load_world(args.data_dir).image_store_config(cache_size=4096)
     else:
-        raise ConfigError(f"{args.data_dir} is not a synthetic world; give --image-store-kind and --image-store-path")
+        raise ConfigError(f"{args.data_dir} is not a synthetic world; give --image-store-kind and "
+                          "--image-store-path")
     report = probe_checkpoint(args.checkpoint, args.data_dir, args.split, store, cfg.prompt,
                               max_instructions=args.max_instructions, max_samples=args.samples, modes=modes,
                               seed=args.seed, progress=not args.no_progress)

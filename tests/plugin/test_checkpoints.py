@@ -421,9 +421,11 @@ def test_non_json_shard_index_and_tokenizer_are_named(tmp_path):
 
 
 @pytest.mark.parametrize("edit, match", [
-    (lambda c: c["text_config"].update(hidden_size="big"), r"config\.json: bad model config: .*'hidden_size' expected int"),
+    (lambda c: c["text_config"].update(hidden_size="big"),
+     r"config\.json: bad model config: .*'hidden_size' expected int"),
     (lambda c: c.update(vision_config=[1, 2]), r"config\.json: vision_config must be a JSON object"),
-    (lambda c: c["text_config"].update(hidden_size=-4), r"config\.json: the config describes a model that cannot be built"),
+    (lambda c: c["text_config"].update(hidden_size=-4),
+     r"config\.json: the config describes a model that cannot be built"),
 ])
 def test_config_field_of_the_wrong_type_or_value_names_config_json(tmp_path, edit, match):
     folder = saved(tmp_path / "ckpt")
@@ -480,5 +482,6 @@ def test_convert_refuses_a_used_or_impossible_destination_before_loading(tmp_pat
 def test_unavailable_device_is_refused_before_the_weights_are_read(tmp_path):
     folder = saved(tmp_path / "ckpt")
     (folder / "model.safetensors").write_bytes(b"never read")
-    with pytest.raises(ConfigError, match=r"device: 'cuda' is not available .*available: cpu.*agent_options\.device=cpu"):
+    expected = r"device: 'cuda' is not available .*available: cpu.*agent_options\.device=cpu"
+    with pytest.raises(ConfigError, match=expected):
         load_tagavlm(folder, device="cuda")

@@ -15,6 +15,7 @@ import tempfile
 from pathlib import Path
 
 import pytest
+import torch
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -23,6 +24,7 @@ from tagavlm_plugin.presets import tiny_config, tiny_tokenizer
 from tests.reliability.fuzzing import expect_refusal
 from tests.reliability.hypothesis_profile import fuzz_settings
 
+REPO = Path(__file__).resolve().parents[2]
 SAFETENSORS_LENGTH_BYTES = 8
 """A safetensors file starts with the header length as a little-endian u64."""
 NOT_WHITESPACE = st.sampled_from(b"x{}[]:,\"0129-AZ\xff\x00")
@@ -153,3 +155,20 @@ def _is_json(content: bytes) -> bool:
     except (ValueError, UnicodeDecodeError):
         return False
     return True
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_shipped_gpu_eval_config_on_a_cpu_machine_names_the_device(checkpoint, tmp_path, data_dir):
+    """The 0.5B config sets ``device: cuda``: on a CPU-only torch the refusal says what to change."""
+    h5py = pytest.importorskip("h5py")
+    views = tmp_path / "views.h5"
+    h5py.File(views, "w").close()
+    (tmp_path / "skybox").mkdir()
+    config = REPO / "eval_configs" / "r2r_val_unseen_tagavlm_0.5b.yaml"
+    expect_refusal(["eval", "--config", config, "--data-dir", data_dir, "--no-progress",
+                    "--set", f"agent_options.checkpoint={checkpoint}",
+                    "--set", f"agent_options.image_store.path={views}",
+                    "--set", f"agent_options.image_store.skybox_root={tmp_path / 'skybox'}",
+                    "--set", f"output={tmp_path / 'run'}"],
+                   names=["device: 'cuda' is not available", "available: cpu", "--set agent_options.device=cpu"],
+                   protect=[checkpoint, config])
