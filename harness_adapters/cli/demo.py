@@ -52,7 +52,7 @@ def add_plot_command(subparsers: argparse._SubParsersAction) -> argparse.Argumen
     parser.add_argument("--data-dir", required=True, type=Path,
                         help="folder with r2r/ (annotations, for the ground truth) and connectivity/")
     parser.add_argument("--output", required=True, type=Path, help="folder for the PNG files")
-    parser.add_argument("--episodes", type=_episode_count, default=DEFAULT_PLOT_EPISODES,
+    parser.add_argument("--episodes", type=_episode_count, default=DEFAULT_PLOT_EPISODES, metavar="N|all",
                         help=f"plot the first N episodes, or '{ALL_EPISODES}' (default: {DEFAULT_PLOT_EPISODES})")
     parser.add_argument("--split", default=None,
                         help="annotation split of the episodes (default: search every R2R_*.json)")
