@@ -14,7 +14,9 @@ library (torch, numpy, PIL) without our code translating them stay bugs: they ne
 """
 from __future__ import annotations
 
+import json
 import linecache
+import os
 from pathlib import Path
 from types import TracebackType
 
@@ -28,6 +30,27 @@ a bad value, an optional dependency that is not installed)."""
 
 class UserInputError(Exception):
     """Bad input (config value, flag, file): the message names it; the CLI prints one line, exit 2."""
+
+
+class DataFileError(UserInputError, ValueError):
+    """A data file (annotations, connectivity, manifests, run records) that cannot be read as it must be."""
+
+
+def read_text_file(path: str | os.PathLike, what: str, error: type[Exception] = DataFileError) -> str:
+    """The UTF-8 text of ``path``; a file that is not UTF-8 raises ``error`` naming the file and ``what`` it is."""
+    try:
+        return Path(path).read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise error(f"{path}: not UTF-8 text ({what}: {exc.reason} at byte {exc.start})") from None
+
+
+def read_json_file(path: str | os.PathLike, what: str, error: type[Exception] = DataFileError) -> object:
+    """The parsed JSON of ``path``; non-UTF-8 or invalid JSON raises ``error`` naming the file and ``what`` it is."""
+    text = read_text_file(path, what, error)
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise error(f"{path}: not valid JSON ({what}: {exc})") from None
 
 
 def _own_roots() -> tuple[Path, ...]:

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 from tagavlm_plugin.constants import SUCCESS_RADIUS_M
+from tagavlm_plugin.errors import read_json_file, read_text_file
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from matplotlib.figure import Figure
@@ -370,19 +371,18 @@ def read_results(results_path: str | Path) -> list[dict]:
     if not path.is_file():
         raise FileNotFoundError(f"results file not found: {path}")
     records = []
-    with path.open(encoding="utf-8") as handle:
-        for number, line in enumerate(handle, start=1):
-            if not line.strip():
-                continue
-            try:
-                record = json.loads(line)
-            except json.JSONDecodeError as exc:
-                raise ValueError(f"{path}:{number}: not valid JSON: {exc}") from None
-            if not isinstance(record, dict) or "instr_id" not in record:
-                raise ValueError(f"{path}:{number}: expected an object with 'instr_id'")
-            if "trajectory" not in record and "path" not in record:
-                raise ValueError(f"{path}:{number}: episode {record['instr_id']} has no 'trajectory' (or 'path')")
-            records.append(record)
+    for number, line in enumerate(read_text_file(path, "results file").splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}:{number}: not valid JSON: {exc}") from None
+        if not isinstance(record, dict) or "instr_id" not in record:
+            raise ValueError(f"{path}:{number}: expected an object with 'instr_id'")
+        if "trajectory" not in record and "path" not in record:
+            raise ValueError(f"{path}:{number}: episode {record['instr_id']} has no 'trajectory' (or 'path')")
+        records.append(record)
     return records
 
 
@@ -396,10 +396,9 @@ def _annotation_index(data_dir: Path, split: str | None) -> dict[str, dict]:
     index: dict[str, dict] = {}
     for name in splits:
         path = split_file(data_dir, name)
-        try:
-            items = json.loads(path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{path}: not valid JSON: {exc}") from None
+        items = read_json_file(path, f"R2R {name} annotations")
+        if not isinstance(items, list) or not all(isinstance(item, dict) and "path_id" in item for item in items):
+            raise ValueError(f"{path}: expected a list of R2R annotation objects, each with a 'path_id'")
         for item in items:
             index.setdefault(str(item["path_id"]), item)
     return index

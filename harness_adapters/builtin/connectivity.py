@@ -24,7 +24,6 @@ computed lazily per scan on first access and cached on the :class:`ScanGraph`.
 """
 from __future__ import annotations
 
-import json
 import math
 import re
 import warnings
@@ -35,6 +34,8 @@ from pathlib import Path
 
 import networkx as nx
 import numpy as np
+
+from tagavlm_plugin.errors import read_json_file, read_text_file
 
 CONNECTIVITY_DIRNAME = "connectivity"
 """Sub-folder of a data dir that holds ``{scan}_connectivity.json`` and ``scans.txt``."""
@@ -138,7 +139,7 @@ def read_scan_list(data_dir: str | Path) -> list[str]:
     path = connectivity_dir(data_dir) / SCANS_FILENAME
     if not path.is_file():
         raise FileNotFoundError(f"scan list not found: {path}")
-    scans = [line.strip() for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]
+    scans = [line.strip() for line in read_text_file(path, "scan list").splitlines() if line.strip()]
     for n, scan in enumerate(scans, start=1):
         check_scan_id(scan, f"{path}: line {n}")
     return scans
@@ -146,10 +147,7 @@ def read_scan_list(data_dir: str | Path) -> list[str]:
 
 def read_json_list(path: Path, what: str) -> list:
     """A JSON file whose top level must be a list; errors name the file."""
-    try:
-        items = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON: {exc}") from None
+    items = read_json_file(path, what)
     if not isinstance(items, list):
         raise ValueError(f"{path}: expected a list of {what}, got {type(items).__name__}")
     return items

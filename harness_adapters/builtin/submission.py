@@ -13,6 +13,8 @@ import math
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
+from tagavlm_plugin.errors import read_json_file
+
 from .connectivity import Connectivity
 
 TRIPLE_LEN = 3
@@ -103,12 +105,9 @@ def validate_submission_file(path: str | Path, episodes: Sequence[dict], connect
                              require_all: bool = True) -> None:
     """:func:`validate_submission` on a file; invalid JSON names the file."""
     path = Path(path)
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise SubmissionError(f"submission file not found: {path}") from None
-    except json.JSONDecodeError as exc:
-        raise SubmissionError(f"{path}: not valid JSON: {exc}") from None
+    if not path.is_file():
+        raise SubmissionError(f"submission file not found: {path}")
+    data = read_json_file(path, "submission", SubmissionError)
     try:
         validate_submission(data, episodes, connectivity, require_all)
     except SubmissionError as exc:

@@ -24,6 +24,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
+from ..errors import read_json_file
+
 SAP_FORMAT = "tagavlm-sap"
 """``manifest.json["format"]`` of a sample folder."""
 SAP_FORMAT_VERSION = 1
@@ -118,7 +120,9 @@ def read_manifest(folder: str | os.PathLike) -> dict[str, Any]:
     path = Path(folder) / MANIFEST_FILENAME
     if not path.is_file():
         raise FileNotFoundError(f"SAP manifest not found: {path}")
-    manifest = json.loads(path.read_text(encoding="utf-8"))
+    manifest = read_json_file(path, "SAP manifest")
+    if not isinstance(manifest, dict):
+        raise ValueError(f"{path}: a SAP manifest must be a JSON object, got {type(manifest).__name__}")
     if manifest.get("format") != SAP_FORMAT:
         raise ValueError(f"{path}: format is {manifest.get('format')!r}, expected {SAP_FORMAT!r}")
     if manifest.get("version") != SAP_FORMAT_VERSION:

@@ -463,3 +463,29 @@ def test_demo_output_dir_is_checked_before_any_work(tmp_path):
         with pytest.raises(RunFolderError, match=f"output_dir: .*{message}"):
             run_demo(cfg, log=lambda message: None)
     assert not (tmp_path / "cache").exists()  # refused before the world was built
+
+
+# --------------------------------------------------------------------------- bytes that are not text
+NOT_UTF8 = b"\xff\xfe\x00 not text \x80"
+
+
+@pytest.mark.parametrize("name", ["annotations", "scans.txt", "connectivity"])
+def test_data_files_that_are_not_utf8_are_named(world, tmp_path, name):
+    target = {"annotations": world / "r2r" / ANNOTATIONS, "scans.txt": world / "connectivity" / "scans.txt",
+              "connectivity": world / "connectivity" / GRID_FILE}[name]
+    target.write_bytes(NOT_UTF8)
+    expect_refusal(_eval_argv(world, tmp_path / "out"), names=[target.name, "not UTF-8"], protect=[world])
+
+
+def test_results_and_annotations_that_are_not_utf8_are_named_by_plot(world, tmp_path):
+    out = tmp_path / "run"
+    assert run_cli(_eval_argv(world, out)).returncode == 0
+    results = out / "results.jsonl"
+    good = results.read_bytes()
+    results.write_bytes(NOT_UTF8)
+    plot = ["plot", "--results", str(results), "--data-dir", str(world), "--output", str(tmp_path / "maps"),
+            "--no-progress"]
+    expect_refusal(plot, names=["results.jsonl", "not UTF-8"], protect=[world, out])
+    results.write_bytes(good)
+    (world / "r2r" / ANNOTATIONS).write_bytes(NOT_UTF8)
+    expect_refusal(plot, names=[ANNOTATIONS, "not UTF-8"], protect=[world, out])
