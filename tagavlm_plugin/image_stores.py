@@ -140,8 +140,17 @@ class _ViewOnlyStore(ImageStore):
         return stitch_horizon_panorama(self, scan, viewpoint)
 
 
+HDF5_CHANNEL_ORDER_ATTR = "channel_order"
+"""File attribute naming the stored channel order (``rgb`` or ``bgr``), written by ``tagavlm render-views``;
+a file without it (the authors') holds BGR, as MatterSim's ``state.rgb`` is."""
+
+
 class HDF5ViewStore(_ViewOnlyStore):
     """The authors' HDF5 of 36 MatterSim views per ``"{scan}_{vp}"`` (``uint8 (36, H, W, 3)``, BGR).
+
+    The stored order is the file's ``channel_order`` attribute when present (``render-views`` writes
+    RGB by default), else BGR. ``channel_order="rgb"`` returns true colours either way;
+    ``"bgr-as-stored"`` returns BGR (what the authors' checkpoint saw), swapping an RGB file.
 
     The file is opened on first use (``h5py`` is imported lazily, it is an optional dependency),
     and reopened after a ``fork``/pickling, since an h5py handle must not cross processes.
@@ -154,6 +163,7 @@ class HDF5ViewStore(_ViewOnlyStore):
         self.channel_order: ChannelOrder = channel_order
         self._file: Any = None
         self._pid: int | None = None
+        self._stored_rgb = False
         self._lock = threading.Lock()
         if not self.path.is_file():
             raise FileNotFoundError(f"HDF5 view file not found: {self.path}")
@@ -169,6 +179,12 @@ class HDF5ViewStore(_ViewOnlyStore):
             except OSError as error:
                 raise ImageStoreError(f"{self.path}: not a readable HDF5 file: {error}") from None
             self._pid = os.getpid()
+            stored = self._file.attrs.get(HDF5_CHANNEL_ORDER_ATTR, "bgr")
+            stored = stored.decode() if isinstance(stored, bytes) else str(stored)
+            if stored not in ("rgb", "bgr"):
+                raise ImageStoreError(f"{self.path}: attribute {HDF5_CHANNEL_ORDER_ATTR!r} is {stored!r}, "
+                                      "expected 'rgb' or 'bgr'")
+            self._stored_rgb = stored == "rgb"
         return self._file
 
     def view_array(self, scan: str, viewpoint: str, view_index: int) -> np.ndarray:
@@ -192,8 +208,8 @@ class HDF5ViewStore(_ViewOnlyStore):
                 array = np.asarray(dataset[index])  # (H, W, 3)
             except OSError as error:
                 raise ImageStoreError(f"HDF5 key {key!r} in {self.path} cannot be read: {error}") from None
-        if self.channel_order == "rgb":
-            array = array[..., ::-1]  # BGR -> RGB
+        if (self.channel_order == "rgb") != self._stored_rgb:
+            array = array[..., ::-1]  # swap R and B: the file's order is not the one asked for
         return np.ascontiguousarray(array)
 
     def view(self, scan: str, viewpoint: str, view_index: int) -> Image.Image:

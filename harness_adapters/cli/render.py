@@ -29,6 +29,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from tagavlm_plugin.config_utils import ConfigError
+from tagavlm_plugin.image_stores import HDF5_CHANNEL_ORDER_ATTR
 
 HDF5_SUFFIXES = (".h5", ".hdf5")
 IMAGE_FORMATS = ("jpg", "png")
@@ -43,8 +44,6 @@ PROGRESS_SUFFIX = ".progress"
 """HDF5 runs: ``OUT.partial.progress`` lists the finished keys, one a line (the resume record)."""
 PARTIAL_SUFFIX = ".partial"
 """HDF5 runs write ``OUT.partial`` and rename it to ``OUT`` when every viewpoint is in."""
-CHANNEL_ORDER_ATTR = "channel_order"
-"""File attribute of a rendered HDF5: ``rgb`` or ``bgr`` (the authors' file is ``bgr``)."""
 GIB = 1024 ** 3
 MIB = 1024 ** 2
 
@@ -253,7 +252,7 @@ def _create_hdf5_layout(path: Path, jobs: list[_Job], width: int, height: int, c
     tmp = path.with_name(path.name + ".tmp")
     shape = (NUM_VIEWS, height, width, 3)
     with h5py.File(tmp, "w") as handle:
-        handle.attrs[CHANNEL_ORDER_ATTR] = channel_order
+        handle.attrs[HDF5_CHANNEL_ORDER_ATTR] = channel_order
         for job in jobs:
             dcpl = h5py.h5p.create(h5py.h5p.DATASET_CREATE)
             dcpl.set_alloc_time(h5py.h5d.ALLOC_TIME_EARLY)
@@ -277,7 +276,7 @@ def _run_hdf5(jobs: list[_Job], settings: _RenderSettings, workers: int, progres
         _create_hdf5_layout(partial, jobs, settings.width, settings.height, settings.channel_order)
     keys = [job.key for job in jobs]
     with h5py.File(partial, "r") as handle:
-        stored_keys, order = set(handle.keys()), handle.attrs.get(CHANNEL_ORDER_ATTR)
+        stored_keys, order = set(handle.keys()), handle.attrs.get(HDF5_CHANNEL_ORDER_ATTR)
         shapes = {handle[key].shape for key in stored_keys}
     if stored_keys != set(keys) or order != settings.channel_order or \
             shapes != {(NUM_VIEWS, settings.height, settings.width, 3)}:
@@ -319,9 +318,6 @@ def run_render_views(args: argparse.Namespace) -> int:
     settings = _RenderSettings(str(skyboxes), width, height, float(args.vfov), args.channel_order, args.device,
                                str(output), None if is_hdf5 else args.image_format, threads)
     print(_size_line(jobs, width, height, "hdf5" if is_hdf5 else args.image_format), flush=True)
-    if is_hdf5 and args.channel_order == "rgb":
-        print("render-views: writing RGB; the authors' HDF5 (and HDF5ViewStore's reading) is BGR: "
-              "--channel-order bgr writes that", flush=True)
     rendered = _run_hdf5(jobs, settings, args.workers, args.progress) if is_hdf5 else \
         _run_folder(jobs, settings, args.workers, args.progress)
     print(f"render-views: rendered {rendered:,} viewpoints ({len(jobs) - rendered:,} already done) -> {output}")

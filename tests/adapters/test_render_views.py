@@ -117,11 +117,10 @@ def test_folder_layout_holds_the_rendered_views(small_data, tmp_path, capsys) ->
     assert _digests(out) == before
 
 
-def test_hdf5_layout_and_channel_order(small_data, tmp_path, capsys) -> None:
+def test_hdf5_layout_and_channel_order(small_data, tmp_path) -> None:
     skyboxes, data, items = small_data
     rgb_file, bgr_file = tmp_path / "rgb.h5", tmp_path / "bgr.h5"
     assert main(_render_views(skyboxes, data, rgb_file)) == 0
-    assert "--channel-order bgr writes that" in capsys.readouterr().out
     assert main(_render_views(skyboxes, data, bgr_file, "--channel-order", "bgr", "--viewpoints",
                               items[1]["image_id"])) == 0
     with h5py.File(rgb_file, "r") as handle:
@@ -131,10 +130,14 @@ def test_hdf5_layout_and_channel_order(small_data, tmp_path, capsys) -> None:
             assert np.array_equal(handle[f"{SCAN}_{item['image_id']}"][()], _expected(skyboxes, item))
     with h5py.File(bgr_file, "r") as handle:
         assert list(handle.keys()) == [f"{SCAN}_{items[1]['image_id']}"] and handle.attrs["channel_order"] == "bgr"
-    # The authors' layout: HDF5ViewStore reads the BGR file back as the true colours.
-    store = HDF5ViewStore(bgr_file)
-    assert np.array_equal(np.asarray(store.view(SCAN, items[1]["image_id"], 20)), _expected(skyboxes, items[1])[20])
-    store.close()
+    # HDF5ViewStore reads the file's channel_order attribute: true colours from both files with "rgb",
+    # BGR (what the authors' checkpoint saw) from both with "bgr-as-stored".
+    expected = _expected(skyboxes, items[1])[20]
+    for path in (rgb_file, bgr_file):
+        for order, want in (("rgb", expected), ("bgr-as-stored", expected[..., ::-1])):
+            store = HDF5ViewStore(path, channel_order=order)
+            assert np.array_equal(store.view_array(SCAN, items[1]["image_id"], 20), want), (path.name, order)
+            store.close()
     assert not list(tmp_path.glob("*.partial*")), "the partial file and its record are gone after a finished run"
 
 
