@@ -38,6 +38,17 @@ def test_int_accepted_for_float_and_integral_float_for_int():
     assert cfg.steps == 4 and isinstance(cfg.inner.weight, float)
 
 
+def test_exponent_without_a_dot_is_a_number_for_float_fields():
+    """PyYAML (YAML 1.1) reads ``2e-5`` as a string: ``--set optim.lr=2e-5`` must still mean 2e-5."""
+    cfg = from_dict(Outer, apply_overrides({}, ["inner.weight=2e-5"]))
+    assert cfg.inner.weight == 2e-5
+    assert from_dict(Outer, {"inner": {"weight": "1E3"}}).inner.weight == 1000.0
+    with pytest.raises(ConfigError, match="inner.weight: expected a number"):
+        from_dict(Outer, {"inner": {"weight": "lots"}})
+    with pytest.raises(ConfigError, match="name: expected a string"):  # only float fields take the reading
+        from_dict(Outer, {"name": 2e-5})
+
+
 @pytest.mark.parametrize(
     "data, message",
     [
