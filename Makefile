@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 STAMP := $(VENV)/.installed
 
-.PHONY: test demo install bench bench-quick clean
+.PHONY: test lint demo install bench bench-quick clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -22,13 +22,17 @@ install: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q tests
 
+# ruff (ruff.toml: pyflakes, pycodestyle, import order); .ci/run runs it before the tests.
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+
 demo: $(STAMP)
 	$(VENV)/bin/tagavlm demo
 
+# The full benchmark runs (minutes; tables in the README); bench-quick is the CI smoke of every one.
 bench: $(STAMP)
-	$(PY) benchmarks/harness.py
-	$(PY) benchmarks/star_attention.py
-	$(PY) benchmarks/agent_step.py
+	@for script in benchmarks/*.py; do [ "$$script" = benchmarks/gpu_check.py ] && continue; \
+		echo "== $$script"; $(PY) $$script || exit 1; done
 
 # Every benchmark in its --quick mode (tiny sizes, the same code paths; tests/test_benchmarks.py runs them too).
 bench-quick: $(STAMP)
