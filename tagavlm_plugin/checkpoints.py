@@ -7,7 +7,11 @@ Layouts (detected from ``config.json``):
   ``config.json``; tensors ``model.layers.{i}.*``, ``model.mm_projector.{0,2}.*``,
   ``model.image_newline``, ``model.vision_tower.vision_tower.vision_model.*``, ``lm_head.weight`` and,
   for TagaVLM, ``model.layers.{i}.self_attn.sprel_linear.{weight,bias}``. The SigLIP config is not in
-  ``config.json`` (it names a hub id), so it is inferred from tensor shapes; nothing is downloaded.
+  ``config.json`` (it names a hub id), so it is inferred from tensor shapes and that name; nothing is
+  downloaded. The image size is NOT ``grid x patch``: SigLIP's patch conv has no padding, so a 384 px
+  input gives floor((384 - 14) / 14) + 1 = 27 patches a side, and 27 x 14 = 378 would resize every
+  image to the wrong size. It comes from the tower name (``...-patch14-384``) when the name agrees
+  with the tensors, else it is the smallest size that gives the stored grid.
   ``sprel_linear`` is applied to +D by the authors, ours to -D: the weight sign is flipped on load.
   A base checkpoint without ``sprel_linear`` starts with STAR at ``star_init`` (zero by default).
 * ``hf_llava_onevision`` - transformers' ``LlavaOnevisionForConditionalGeneration`` (``llava-hf/*``).
@@ -63,6 +67,8 @@ SIGLIP_LAYER_NORM_EPS = 1e-6
 SIGLIP_ACT = "gelu_pytorch_tanh"
 KNOWN_FULL_SIGLIP_LAYERS = {(1152, 14, 384): 27}
 """Full encoder depth of published towers keyed by (width, patch, image size): so400m-patch14-384 has 27."""
+VISION_TOWER_NAME_SIZES = re.compile(r"patch(\d+)-(\d+)(?:$|[^\d])")
+"""``patch{P}-{S}`` in a tower name such as ``google/siglip-so400m-patch14-384``: patch P, image S px."""
 
 QWEN2_CONFIG_KEYS = (
     "vocab_size",
@@ -203,13 +209,37 @@ def _require(state_dict: dict[str, torch.Tensor], keys: Iterable[str], where: st
         raise CheckpointError(f"{where}: missing tensors needed to infer the model shape: {absent}")
 
 
+def patches_per_side(image_size: int, patch_size: int) -> int:
+    """Patches along one side of a SigLIP input: the stride-``patch`` conv without padding."""
+    return (image_size - patch_size) // patch_size + 1
+
+
+def infer_image_size(side: int, patch_size: int, tower_name: str | None = None) -> int:
+    """The SigLIP input size of a tower with ``side`` x ``side`` patches of ``patch_size`` px.
+
+    The tower name's ``patch{P}-{S}`` wins when P is the stored patch size and S gives the stored
+    grid (so400m-patch14-384: 27 patches a side at 384 px); otherwise ``side * patch_size``, the
+    only size at which the grid covers the image exactly (never the name of another tower).
+    """
+    match = VISION_TOWER_NAME_SIZES.search(tower_name or "")
+    if match is not None:
+        named_patch, named_size = int(match.group(1)), int(match.group(2))
+        if named_patch == patch_size and patches_per_side(named_size, patch_size) == side:
+            return named_size
+        logger.warning("vision tower %r does not match the stored %dx%d grid of %d px patches; image size %d",
+                       tower_name, side, side, patch_size, side * patch_size)
+    return side * patch_size
+
+
 def infer_siglip_config(
     state_dict: dict[str, torch.Tensor],
     prefix: str,
     full_layers: int | None = None,
     vision_overrides: dict[str, Any] | None = None,
+    tower_name: str | None = None,
 ) -> tuple[SiglipVisionConfig, int]:
-    """SigLIP config from the tensors under ``prefix``; returns (config, layers present).
+    """SigLIP config from the tensors under ``prefix`` (and ``tower_name``, the checkpoint's
+    ``mm_vision_tower``, for the image size: :func:`infer_image_size`); returns (config, layers present).
 
     ``full_layers`` is the depth of the published tower; by default the known so400m depth, else
     one more than stored (LLaVA-NeXT deletes the last layer before saving). The head count cannot
@@ -225,7 +255,7 @@ def infer_siglip_config(
     side = math.isqrt(num_positions)
     if side * side != num_positions:
         raise CheckpointError(f"{position_key} has {num_positions} positions, not a square patch grid")
-    image_size = side * patch_size
+    image_size = infer_image_size(side, patch_size, tower_name)
     stored_layers = _count_layers(state_dict, f"{prefix}encoder.layers.")
     if full_layers is None:
         full_layers = KNOWN_FULL_SIGLIP_LAYERS.get((hidden_size, patch_size, image_size), stored_layers + 1)
@@ -269,7 +299,9 @@ def config_from_llava_qwen(
     text_fields["vocab_size"] = state_dict[embed_key].shape[0]
     text_fields.setdefault("tie_word_embeddings", "lm_head.weight" not in state_dict)
     text_config = Qwen2Config(**text_fields)
-    vision_config, _ = infer_siglip_config(state_dict, LLAVA_VISION_PREFIX, full_vision_layers, vision_overrides)
+    vision_config, _ = infer_siglip_config(
+        state_dict, LLAVA_VISION_PREFIX, full_vision_layers, vision_overrides, config_dict.get("mm_vision_tower")
+    )
     projector_type = config_dict.get("mm_projector_type", "mlp2x_gelu")
     select_feature = config_dict.get("mm_vision_select_feature", "patch")
     if select_feature != "patch":
