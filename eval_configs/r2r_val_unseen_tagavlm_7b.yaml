@@ -1,5 +1,5 @@
 # tagavlm eval --config eval_configs/r2r_val_unseen_tagavlm_7b.yaml --data-dir ../shared/data
-# TagaVLM-7B on R2R val_unseen (2,349 episodes), constrained scoring over the global action space.
+# TagaVLM-7B on R2R val_unseen (2,349 episodes), the authors' evaluation (compat: authors).
 # Paper (val_unseen, 7B): NE 4.97, OSR 60.2, SR 51.09, SPL 47.18.
 # Checkpoint: the authors' released TagaVLM-7B (LLaVA-NeXT `llava_qwen` layout; loaded as is, or
 # converted once with `tagavlm convert`) in checkpoints/tagavlm-7b. Images: their HDF5 of the 36
@@ -22,8 +22,10 @@ agent_options:
     skybox_root: data/matterport_skybox
     channel_order: bgr-as-stored
     cache_size: 4096
-  decode: constrained
-  budget_fallback: best_scored
+  # The authors' evaluation of their release (docs/FIDELITY.md): their system prompt, node order,
+  # FloydGraph fp16 distances, free generation with their parsing and decode-time STAR bias, walk
+  # back to the start at the budget. compat: ours = constrained scoring and our fixes.
+  compat: authors
   device: cuda
-  dtype: bfloat16
+  dtype: float16  # as their evaluation ran; bfloat16 with compat: ours
   continuation_batch_size: 16

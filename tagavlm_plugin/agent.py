@@ -18,8 +18,15 @@ token log-probabilities; a softmax over the valid answers gives a probability pe
 to 1 over the action space, and the agent takes the most probable one. The model can therefore
 never produce an invalid answer, unlike free generation.
 
-``decode: generate`` reproduces the authors: greedy generation, parse the first answer, and
-treat anything unparseable or outside the action space as stop.
+``decode: generate``: greedy generation, parse the answer, and treat anything unparseable or
+outside the action space as stop. Special tokens that no valid answer contains (``<image>`` first
+of all: fed back, it would be read as an image placeholder) are never generated.
+
+**Compatibility profile** (``compat: ours | authors``). ``authors`` reproduces the authors'
+evaluation of their released checkpoints; ``ours`` (the default) is this project's behaviour. The
+profile sets every switch of :class:`FidelityOptions` and ``decode`` / ``budget_fallback``; a switch
+set explicitly wins. :meth:`TagaVLMAgentConfig.fidelity_report` names them all (``tagavlm eval``
+writes it to ``run.json`` and ``metrics.json``); ``docs/FIDELITY.md`` explains each.
 
 **Budget.** At the ``max_decisions``-th decision a move is overridden: ``budget_fallback:
 best_scored`` goes to the visited node where the model gave stop its highest probability (DUET's
@@ -34,6 +41,7 @@ The agent never reads the privileged observation keys (``gt_path``, ``distance``
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -48,7 +56,20 @@ from .config_utils import ConfigError, load_config, read_yaml
 from .constants import MAX_DECISIONS
 from .image_stores import ImageStore, ImageStoreConfig, node_image, open_image_store
 from .processing import TagaVLMProcessor
-from .prompt import ANSWER_END, IM_END, NavPrompt, NodeImage, PromptConfig, build_prompt, valid_answer_index
+from .prompt import (
+    ANSWER_END,
+    AUTHORS_SYSTEM_PROMPT,
+    IM_END,
+    NODE_ANSWER_TEMPLATE,
+    STOP_ANSWER,
+    NavPrompt,
+    NodeImage,
+    NodeOrder,
+    PromptConfig,
+    build_prompt,
+    parse_answer_authors,
+    valid_answer_index,
+)
 from .topo_map import CandidateObs, TopoMap
 
 DecodeMode = Literal["constrained", "generate"]
@@ -59,6 +80,61 @@ STOP_KEY = "stop"
 """Key of the stop action in :attr:`Action.scores` (moves are keyed by viewpoint id)."""
 EVAL_CONFIG_AGENT_SECTION = "agent_options"
 """Section of an eval config (``eval_configs/*.yaml``) that holds the agent's options."""
+Compat = Literal["ours", "authors"]
+PromptText = Literal["ours", "authors"]
+Vocabulary = Literal["checkpoint", "tokenizer"]
+DistanceSource = Literal["shortest", "floyd"]
+AnswerParsing = Literal["ours", "authors"]
+ANSWER_DIGITS = "0123456789"
+"""Characters of a node index: their tokens are part of valid answers and are never suppressed."""
+
+
+@dataclass
+class FidelityOptions:
+    """The switches between our behaviour and the authors' evaluation (``docs/FIDELITY.md``).
+
+    ``None`` = the value of the config's ``compat`` profile (:data:`PROFILES`); resolved when the
+    agent config is built, so after that every field holds a value.
+    """
+
+    prompt_text: PromptText | None = None
+    """``authors``: their ``conv_qwen_nav`` system prompt byte for byte and the instruction as the
+    dataset gives it; ``ours``: our system prompt and whitespace-normalised instructions."""
+    node_order: NodeOrder | None = None
+    """``first_observation`` (authors: the current slot may hold another node after a backtrack)
+    or ``visit`` (ours); see ``PromptConfig.node_order``."""
+    decode_star_bias: bool | None = None
+    """True: the authors' decode-time STAR bias on generated tokens (``star_attention``), for both
+    ``generate`` and the continuation tokens of constrained scoring."""
+    vocabulary: Vocabulary | None = None
+    """``tokenizer``: answer over the first ``len(tokenizer)`` ids only, as the authors' loader
+    truncates the LM head; ``checkpoint``: the full stored vocabulary."""
+    distances: DistanceSource | None = None
+    """``floyd``: DUET ``FloydGraph``'s distances (authors); ``shortest``: true shortest paths
+    through visited nodes (ours)."""
+    fp16_distances: bool | None = None
+    """True: distances rounded to float16 (through float32, as the authors' arrays go) before STAR."""
+    pool_single_image: bool | None = None
+    """False: a prompt with a single node image feeds it unpooled (730 tokens), as the authors' code
+    does; True: every image pooled alike (82 tokens)."""
+    answer_parsing: AnswerParsing | None = None
+    """``generate`` only. ``authors``: "stop" anywhere -> stop, else the first number of the text
+    if "node" occurs (fewer than 3 digits, a node index, not the node stood on), anything else ->
+    stop; ``ours``: the first well-formed ``<stop>`` / ``<node>i</node>`` in the action space."""
+
+
+PROFILES: dict[str, dict[str, Any]] = {
+    "ours": {"prompt_text": "ours", "node_order": "visit", "decode_star_bias": False,
+             "vocabulary": "checkpoint", "distances": "shortest", "fp16_distances": False,
+             "pool_single_image": True, "answer_parsing": "ours",
+             "decode": "constrained", "budget_fallback": "best_scored"},
+    "authors": {"prompt_text": "authors", "node_order": "first_observation", "decode_star_bias": True,
+                "vocabulary": "tokenizer", "distances": "floyd", "fp16_distances": True,
+                "pool_single_image": False, "answer_parsing": "authors",
+                "decode": "generate", "budget_fallback": "authors"},
+}
+"""Each ``compat`` profile's value for every :class:`FidelityOptions` field plus ``decode`` and
+``budget_fallback``."""
 
 
 @dataclass
@@ -74,11 +150,19 @@ class TagaVLMAgentConfig:
     """Where node images come from (panoramas for visited nodes, discrete views for candidates)."""
     prompt: PromptConfig = field(default_factory=PromptConfig)
     """INP variant (layout, action space, text map): the paper's ablations."""
-    decode: DecodeMode = "constrained"
-    """``constrained``: score every valid answer; ``generate``: free greedy generation + parsing."""
-    budget_fallback: BudgetFallback = "best_scored"
+    compat: Compat = "ours"
+    """Compatibility profile: ``authors`` reproduces the authors' evaluation (the default of the
+    released checkpoints' eval configs), ``ours`` this project's behaviour. Sets every
+    :class:`FidelityOptions` switch, ``decode`` and ``budget_fallback`` not set explicitly."""
+    fidelity: FidelityOptions = field(default_factory=FidelityOptions)
+    """Single switches of the profile (``docs/FIDELITY.md``); unset ones follow ``compat``."""
+    decode: DecodeMode | None = None
+    """``constrained``: score every valid answer; ``generate``: free greedy generation + parsing.
+    Unset: the profile's (``ours``: constrained, ``authors``: generate)."""
+    budget_fallback: BudgetFallback | None = None
     """At the last decision: ``best_scored`` = go to the node with the highest stop probability
-    (needs ``constrained``); ``authors`` = walk back to the start node (their release)."""
+    (needs ``constrained``); ``authors`` = walk back to the start node (their release). Unset: the
+    profile's (``ours``: best_scored, ``authors``: authors)."""
     max_decisions: int = MAX_DECISIONS
     """Decisions per episode (DUET's ``max_action_len``); the fall-back runs at the last one."""
     max_new_tokens: int = 16
@@ -100,6 +184,25 @@ class TagaVLMAgentConfig:
     """Encode each distinct node image once per episode; False re-encodes every step (benchmarks)."""
 
     def __post_init__(self) -> None:
+        if self.compat not in PROFILES:
+            raise ConfigError(f"compat: {self.compat!r} is not one of {list(PROFILES)}")
+        profile = PROFILES[self.compat]
+        if isinstance(self.fidelity, dict):
+            from .config_utils import from_dict
+
+            self.fidelity = from_dict(FidelityOptions, self.fidelity, "fidelity")
+        self.fidelity = dataclasses.replace(self.fidelity, **{
+            f.name: profile[f.name] for f in dataclasses.fields(FidelityOptions) if getattr(self.fidelity, f.name) is None
+        })
+        if self.decode is None:
+            self.decode = profile["decode"]
+        if self.budget_fallback is None:
+            self.budget_fallback = profile["budget_fallback"]
+        default_prompt = PromptConfig()
+        for name in ("node_order", "normalise_instruction"):
+            if getattr(self.prompt, name) != getattr(default_prompt, name):
+                raise ConfigError(f"prompt.{name}: set by the compatibility profile; use fidelity."
+                                  f"{'node_order' if name == 'node_order' else 'prompt_text'} instead")
         for name in ("max_decisions", "max_new_tokens", "batch_size", "continuation_batch_size",
                      "vision_batch_size"):
             value = getattr(self, name)
@@ -122,6 +225,20 @@ class TagaVLMAgentConfig:
             value = getattr(self, name)
             if value is not None:
                 setattr(self, name, Path(value))
+
+    def fidelity_report(self) -> dict[str, Any]:
+        """The profile and the resolved value of every switch (what ``tagavlm eval`` records)."""
+        return {"compat": self.compat, "decode": self.decode, "budget_fallback": self.budget_fallback,
+                **dataclasses.asdict(self.fidelity)}
+
+    def effective_prompt(self) -> PromptConfig:
+        """``prompt`` with the profile's prompt switches applied (system text, node order, instruction)."""
+        authors_text = self.fidelity.prompt_text == "authors"
+        system = self.prompt.system_prompt
+        if system is None and authors_text:
+            system = AUTHORS_SYSTEM_PROMPT
+        return dataclasses.replace(self.prompt, system_prompt=system, node_order=self.fidelity.node_order,
+                                   normalise_instruction=not authors_text)
 
 
 def load_agent_config(path: str | Path, overrides: Sequence[str] = ()) -> TagaVLMAgentConfig:
@@ -160,6 +277,12 @@ class _EpisodeState:
     """viewpoint -> highest P(stop) the model gave while standing there."""
     visual_tokens: dict[NodeImage, torch.Tensor] = field(default_factory=dict)
     """node image spec -> (T, H) visual tokens on the model's device (the last prompt's nodes)."""
+    unpooled_tokens: dict[NodeImage, torch.Tensor] = field(default_factory=dict)
+    """The same for images fed unpooled (``pool_single_image: false``)."""
+
+    def token_cache(self, pooled: bool) -> dict[NodeImage, torch.Tensor]:
+        """The cache for pooled or unpooled visual tokens."""
+        return self.visual_tokens if pooled else self.unpooled_tokens
 
 
 def _candidates(ob: dict) -> list[CandidateObs]:
@@ -196,6 +319,29 @@ class TagaVLMAgent(NavAgent):
             raise ValueError(f"tokenizer has no {IM_END!r} token (needed to close every answer)")
         self._answer_ids: dict[str, list[int]] = {}
         self._states: list[_EpisodeState] = []
+        self._prompt_config = config.effective_prompt()
+        self.fidelity = config.fidelity
+        vocab_size = int(model.config.text_config.vocab_size)
+        self._vocab_limit = min(len(tokenizer), vocab_size) if self.fidelity.vocabulary == "tokenizer" else vocab_size
+        """Answers are read from logits[..., :limit] (the authors' loader truncates the LM head to it)."""
+        self._suppressed = self._suppressed_token_ids(vocab_size)
+
+    def fidelity_report(self) -> dict[str, Any]:
+        """The compatibility profile and every resolved switch (see :class:`FidelityOptions`)."""
+        return self.config.fidelity_report()
+
+    def _suppressed_token_ids(self, vocab_size: int) -> list[int]:
+        """Ids ``decode: generate`` may never produce: the image placeholder, every special or added
+        token no valid answer contains, and (``vocabulary: tokenizer``) ids past the tokenizer."""
+        answer_ids = set(self.processor.encode_text(STOP_ANSWER + ANSWER_END))
+        answer_ids |= set(self.processor.encode_text(NODE_ANSWER_TEMPLATE.format(index=ANSWER_DIGITS) + ANSWER_END))
+        answer_ids |= {i for digit in ANSWER_DIGITS for i in self.processor.encode_text(digit)}
+        special = set(getattr(self.tokenizer, "all_special_ids", []) or [])
+        special |= set(getattr(self.tokenizer, "added_tokens_decoder", {}) or {})
+        special.add(int(self.model.config.image_token_id))
+        suppressed = {i for i in special if 0 <= i < vocab_size} - answer_ids
+        suppressed |= set(range(self._vocab_limit, vocab_size))
+        return sorted(suppressed)
 
     @classmethod
     def from_config(cls, config: TagaVLMAgentConfig) -> "TagaVLMAgent":
@@ -238,14 +384,25 @@ class TagaVLMAgent(NavAgent):
                 actions[k] = Action.stop_here()
             else:
                 pending.append(k)
-        prompts = {k: build_prompt(states[k].episode.instruction, states[k].topo_map, self.config.prompt)
+        prompts = {k: build_prompt(states[k].episode.instruction, states[k].topo_map, self._prompt_config)
                    for k in pending}
-        for start in range(0, len(pending), self.config.batch_size):
-            chunk = pending[start:start + self.config.batch_size]
-            decided = self._decide([states[k] for k in chunk], [prompts[k] for k in chunk])
-            for k, action in zip(chunk, decided):
-                actions[k] = action
+        # Prompts whose images are fed unpooled (pool_single_image: false) have other token counts per
+        # image, so they are batched apart; decisions do not depend on the batch (tested).
+        groups: dict[bool, list[int]] = {}
+        for k in pending:
+            groups.setdefault(self._pooled(prompts[k]), []).append(k)
+        for pooled, members in groups.items():
+            for start in range(0, len(members), self.config.batch_size):
+                chunk = members[start:start + self.config.batch_size]
+                decided = self._decide([states[k] for k in chunk], [prompts[k] for k in chunk], pooled)
+                for k, action in zip(chunk, decided):
+                    actions[k] = action
         return actions  # type: ignore[return-value]
+
+    def _pooled(self, prompt: NavPrompt) -> bool:
+        """False for a single-image prompt under ``pool_single_image: false`` (the authors' code skips
+        the pooling when a prompt holds one image)."""
+        return self.fidelity.pool_single_image or len(prompt.nodes) > 1
 
     # ------------------------------------------------------------------ per step
     def _observe(self, st: _EpisodeState, ob: dict) -> _EpisodeState:
@@ -265,8 +422,8 @@ class TagaVLMAgent(NavAgent):
         st.topo_map.update(viewpoint, position, candidates)
         return st
 
-    def _decide(self, states: list[_EpisodeState], prompts: list[NavPrompt]) -> list[Action]:
-        inputs = self._model_inputs(states, prompts)
+    def _decide(self, states: list[_EpisodeState], prompts: list[NavPrompt], pooled: bool = True) -> list[Action]:
+        inputs = self._model_inputs(states, prompts, pooled)
         started = time.perf_counter()
         with torch.inference_mode():
             if self.config.decode == "constrained":
@@ -307,8 +464,9 @@ class TagaVLMAgent(NavAgent):
         return max(st.stop_probability, key=st.stop_probability.get)
 
     # ------------------------------------------------------------------ model inputs
-    def _model_inputs(self, states: list[_EpisodeState], prompts: list[NavPrompt]) -> dict[str, torch.Tensor]:
-        features = self._visual_tokens(states, prompts)  # (N, T, H), row-major node order
+    def _model_inputs(self, states: list[_EpisodeState], prompts: list[NavPrompt],
+                      pooled: bool = True) -> dict[str, Any]:
+        features = self._visual_tokens(states, prompts, pooled)  # (N, T, H), row-major node order
         rows = [self.processor.encode_text(prompt.text) for prompt in prompts]
         width = max(len(ids) for ids in rows)
         input_ids = torch.full((len(rows), width), int(self.processor.pad_token_id), dtype=torch.long)  # (B, L)
@@ -316,26 +474,41 @@ class TagaVLMAgent(NavAgent):
         for r, ids in enumerate(rows):  # left padding: the answer follows the last prompt token
             input_ids[r, width - len(ids):] = torch.tensor(ids, dtype=torch.long)
             attention_mask[r, width - len(ids):] = 1
-        inputs = {"input_ids": input_ids.to(self.device), "attention_mask": attention_mask.to(self.device),
-                  "image_features": features}
+        inputs: dict[str, Any] = {"input_ids": input_ids.to(self.device),
+                                  "attention_mask": attention_mask.to(self.device), "image_features": features}
         most = max(len(prompt.nodes) for prompt in prompts)
         distances = torch.zeros((len(prompts), most, most), dtype=torch.float32)  # (B, K, K), zero-padded
         if self.config.use_star:  # all-zero distances = no STAR bias (the no-STAR ablation)
-            for r, prompt in enumerate(prompts):
+            for r, (st, prompt) in enumerate(zip(states, prompts)):
                 n = len(prompt.nodes)
-                distances[r, :n, :n] = torch.from_numpy(prompt.node_distances)  # (N_r, N_r) metres
+                distances[r, :n, :n] = self._node_distances(st, prompt)  # (N_r, N_r) metres
         inputs["node_distances"] = distances.to(self.device)
+        if self.fidelity.decode_star_bias:
+            # Expanded prompt length: each row is left-padded to `width`, then each image adds T - 1.
+            images_per_row = max(len(prompt.nodes) for prompt in prompts)
+            inputs["star_prompt_length"] = width + (features.shape[1] - 1) * images_per_row
         return inputs
 
-    def _visual_tokens(self, states: list[_EpisodeState], prompts: list[NavPrompt]) -> torch.Tensor:
+    def _node_distances(self, st: _EpisodeState, prompt: NavPrompt) -> torch.Tensor:
+        """(N, N) float32 metres between the prompt's nodes, from the source the profile names."""
+        if self.fidelity.distances == "floyd":
+            matrix = st.topo_map.floyd_distance_matrix(prompt.viewpoints)  # (N, N) float64
+        else:
+            matrix = prompt.node_distances  # (N, N) float64
+        distances = torch.from_numpy(matrix.astype("float32"))  # the authors' arrays are float32
+        if self.fidelity.fp16_distances:
+            distances = distances.to(torch.float16).to(torch.float32)
+        return distances
+
+    def _visual_tokens(self, states: list[_EpisodeState], prompts: list[NavPrompt], pooled: bool = True) -> torch.Tensor:
         """(N, T, H) visual tokens of every node of every prompt, encoding only cache misses."""
         missing: dict[tuple[str, NodeImage], list[_EpisodeState]] = {}
         for st, prompt in zip(states, prompts):
             if not self.config.visual_cache:
-                st.visual_tokens.clear()
+                st.token_cache(pooled).clear()
             self.stats.image_lookups += len(prompt.nodes)
             for node in prompt.nodes:
-                if node.image in st.visual_tokens:
+                if node.image in st.token_cache(pooled):
                     self.stats.image_cache_hits += 1
                 else:
                     missing.setdefault((st.episode.scan, node.image), []).append(st)
@@ -348,18 +521,26 @@ class TagaVLMAgent(NavAgent):
                     chunk = keys[start:start + self.config.vision_batch_size]
                     images = [node_image(self.image_store, scan, spec) for scan, spec in chunk]
                     pixels = self.processor.image_processor(images).to(self.device, dtype=self.model.dtype)  # (n, 3, S, S)
-                    encoded.append(self.model.encode_images(pixels))  # (n, T, H)
+                    if pooled:
+                        encoded.append(self.model.encode_images(pixels))  # (n, T, H)
+                    else:
+                        encoded.append(self.model.encode_images(pixels, pool=False))  # (n, T_unpooled, H)
             tokens = torch.cat(encoded)  # (M, T, H)
             for (scan, spec), row in zip(keys, tokens):
                 for st in missing[(scan, spec)]:
-                    st.visual_tokens[spec] = row
+                    st.token_cache(pooled)[spec] = row
             self.stats.images_encoded += len(keys)
             self.stats.vision_seconds += time.perf_counter() - started
         for st, prompt in zip(states, prompts):
             # A candidate's spec only grows (more observers) and a visited node keeps its panorama,
             # so a spec missing from the current prompt is never needed again: keep memory bounded.
-            st.visual_tokens = {node.image: st.visual_tokens[node.image] for node in prompt.nodes}
-        return torch.stack([st.visual_tokens[node.image] for st, prompt in zip(states, prompts)
+            cache = st.token_cache(pooled)
+            kept = {node.image: cache[node.image] for node in prompt.nodes}
+            if pooled:
+                st.visual_tokens = kept
+            else:
+                st.unpooled_tokens = kept
+        return torch.stack([st.token_cache(pooled)[node.image] for st, prompt in zip(states, prompts)
                             for node in prompt.nodes])  # (N, T, H)
 
     def _answer_tokens(self, answer: str) -> list[int]:
@@ -373,7 +554,8 @@ class TagaVLMAgent(NavAgent):
     def _score_answers(self, inputs: dict[str, torch.Tensor], prompts: list[NavPrompt]) -> list[dict[str, float]]:
         """P(answer) for every valid answer of every prompt, normalised per prompt."""
         out = self.model(**inputs, use_cache=True, logits_to_keep=1)
-        first = out.logits[:, -1].float().log_softmax(-1)  # (B, V)
+        limit = self._vocab_limit
+        first = out.logits[:, -1, :limit].float().log_softmax(-1)  # (B, V)
         prompt_mask = out.attention_mask if out.attention_mask is not None else inputs["attention_mask"]  # (B, L')
         cache = out.cache
         rows, answers, token_lists = [], [], []
@@ -402,8 +584,9 @@ class TagaVLMAgent(NavAgent):
                 attention_mask=torch.cat([prompt_mask[row_index], mask], dim=1),  # (C, L' + A)
                 cache=_select_rows(cache, row_index),
                 use_cache=True,
+                star_prompt_length=inputs.get("star_prompt_length"),  # the continuation is generated text
             )
-            step_logp = cont.logits.float().log_softmax(-1)  # (C, A, V)
+            step_logp = cont.logits[..., :limit].float().log_softmax(-1)  # (C, A, V)
             for c, j in enumerate(chunk):
                 targets = token_lists[j][1:]
                 positions = torch.arange(len(targets), device=self.device)
@@ -415,20 +598,29 @@ class TagaVLMAgent(NavAgent):
             result[r] = {answers[j]: float(p) for j, p in zip(members, normalised)}
         return result
 
-    def _generate(self, inputs: dict[str, torch.Tensor], prompts: list[NavPrompt]) -> list[str]:
-        """Greedy generation + parsing; unparseable or invalid answers become stop (the authors' rule)."""
+    def _generate(self, inputs: dict[str, Any], prompts: list[NavPrompt]) -> list[str]:
+        """Greedy generation + parsing; unparseable or invalid answers become stop (the authors' rule).
+
+        :meth:`_suppressed_token_ids` are masked at every step, so ``<image>`` (which the next step
+        would read as a placeholder) and other specials outside the answers are never produced.
+        """
         generated = self.model.generate(
             **inputs,
             max_new_tokens=self.config.max_new_tokens,
             do_sample=False,
             eos_token_id=self._end_id,
             pad_token_id=int(self.processor.pad_token_id),
+            suppress_tokens=self._suppressed or None,
         )
         new_tokens = generated[:, inputs["input_ids"].shape[1]:]  # (B, new)
         choices = []
         for prompt, tokens in zip(prompts, new_tokens):
             text = self.tokenizer.decode(tokens.tolist(), skip_special_tokens=False)
-            index = valid_answer_index(text, prompt.valid_targets)
+            if self.fidelity.answer_parsing == "authors":
+                index: int | None = parse_answer_authors(text, len(prompt.nodes))
+                index = index if index in prompt.valid_targets else None  # the node stood on -> stop
+            else:
+                index = valid_answer_index(text, prompt.valid_targets)
             target = None if index is None else prompt.valid_targets[index]
             choices.append(prompt.answer_text(target, with_end=False))
         return choices

@@ -140,6 +140,12 @@ class TagaVLMConfig(PreTrainedConfig):
         return self.pooled_grid**2 + int(self.use_image_newline)
 
     @property
+    def unpooled_tokens_per_image(self) -> int:
+        """Visual tokens of an image encoded without pooling (730 for the released model): what the
+        authors' code feeds when a prompt holds a single image."""
+        return self.patch_grid**2 + int(self.use_image_newline)
+
+    @property
     def attention_implementation(self) -> str:
         """The attention the language model runs with (STAR kernel, or plain SDPA without STAR)."""
         return self.star_attn_implementation if self.star_enabled else PLAIN_ATTN_IMPLEMENTATION

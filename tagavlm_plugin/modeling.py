@@ -201,17 +201,19 @@ class TagaVLMModel(TagaVLMPreTrainedModel):
     def set_input_embeddings(self, value: nn.Module) -> None:
         self.language_model.set_input_embeddings(value)
 
-    def encode_images(self, pixel_values: torch.Tensor) -> torch.Tensor:
+    def encode_images(self, pixel_values: torch.Tensor, pool: bool = True) -> torch.Tensor:
         """pixel_values (N, 3, S, S) -> visual tokens (N, tokens_per_image, H).
 
         Order as LLaVA-NeXT ``encode_multimodals``: SigLIP (truncated) -> projector -> 2-D pooling,
-        then the learned ``image_newline`` appended once per image.
+        then the learned ``image_newline`` appended once per image. ``pool=False`` skips the pooling
+        (N, unpooled_tokens_per_image, H): what the authors' code feeds for a prompt with one image.
         """
         config = self.config
         vision_dtype = self.vision_tower.embeddings.patch_embedding.weight.dtype
         patches = self.vision_tower(pixel_values.to(vision_dtype)).last_hidden_state  # (N, P*P, Dv)
         projected = self.multi_modal_projector(patches.to(self.multi_modal_projector.linear_1.weight.dtype))
-        pooled = pool_patch_grid(projected, config.patch_grid, config.pool_stride, config.pool_mode)  # (N, G*G, H)
+        stride = config.pool_stride if pool else 1
+        pooled = pool_patch_grid(projected, config.patch_grid, stride, config.pool_mode)  # (N, G*G, H)
         if self.image_newline is not None:
             newline = self.image_newline.to(pooled.dtype)[None, None, :].expand(pooled.shape[0], 1, -1)  # (N, 1, H)
             pooled = torch.cat([pooled, newline], dim=1)  # (N, G*G+1, H)
@@ -310,6 +312,7 @@ class TagaVLMModel(TagaVLMPreTrainedModel):
         node_distances: torch.Tensor | None = None,
         labels: torch.LongTensor | None = None,
         use_cache: bool | None = None,
+        star_prompt_length: int | None = None,
         **kwargs,
     ) -> TagaVLMModelOutputWithPast:
         if (input_ids is None) == (inputs_embeds is None):
@@ -329,13 +332,16 @@ class TagaVLMModel(TagaVLMPreTrainedModel):
                 )
             if image_features is None:
                 image_features = self.encode_images(pixel_values)
-            if image_features.dim() != 3 or image_features.shape[1:] != (
-                self.config.tokens_per_image,
-                self.config.text_config.hidden_size,
+            allowed_tokens = (self.config.tokens_per_image, self.config.unpooled_tokens_per_image)
+            if (
+                image_features.dim() != 3
+                or image_features.shape[1] not in allowed_tokens
+                or image_features.shape[2] != self.config.text_config.hidden_size
             ):
+                hidden = self.config.text_config.hidden_size
                 raise ValueError(
-                    f"image_features must be (N, {self.config.tokens_per_image}, "
-                    f"{self.config.text_config.hidden_size}), got {tuple(image_features.shape)}"
+                    f"image_features must be (N, {self.config.tokens_per_image}, {hidden}) (or (N, "
+                    f"{self.config.unpooled_tokens_per_image}, {hidden}) unpooled), got {tuple(image_features.shape)}"
                 )
             self._check_counts(input_ids, image_features.shape[0], node_distances)
             most_images = int((input_ids == self.config.image_token_id).sum(-1).max())
@@ -365,9 +371,11 @@ class TagaVLMModel(TagaVLMPreTrainedModel):
             inputs_embeds = self.get_input_embeddings()(input_ids)  # (B, L, H)
         if position_ids is None and attention_mask is not None:
             position_ids = position_ids_from_mask(attention_mask, inputs_embeds.shape[1])
-        star_kwargs = {}
+        star_kwargs: dict = {}
         if self.config.star_enabled and node_index is not None and node_distances is not None:
             star_kwargs = {"node_index": node_index, "node_distances": node_distances}
+        if self.config.star_enabled and star_prompt_length is not None:
+            star_kwargs["star_prompt_length"] = int(star_prompt_length)
         outputs = self.language_model(
             inputs_embeds=inputs_embeds,
             attention_mask=attention_mask,
@@ -419,9 +427,10 @@ class TagaVLMForConditionalGeneration(TagaVLMPreTrainedModel, GenerationMixin):
     def vision_tower(self) -> SiglipVisionModel:
         return self.model.vision_tower
 
-    def encode_images(self, pixel_values: torch.Tensor) -> torch.Tensor:
-        """pixel_values (N, 3, S, S) -> (N, tokens_per_image, H); cache these and pass ``image_features``."""
-        return self.model.encode_images(pixel_values)
+    def encode_images(self, pixel_values: torch.Tensor, pool: bool = True) -> torch.Tensor:
+        """pixel_values (N, 3, S, S) -> (N, tokens_per_image, H); cache these and pass ``image_features``.
+        ``pool=False``: (N, unpooled_tokens_per_image, H), see :meth:`TagaVLMModel.encode_images`."""
+        return self.model.encode_images(pixel_values, pool=pool)
 
     @deprecate_kwarg("past_key_values", "5.40.0", new_name="cache")
     def forward(
@@ -437,6 +446,7 @@ class TagaVLMForConditionalGeneration(TagaVLMPreTrainedModel, GenerationMixin):
         labels: torch.LongTensor | None = None,
         use_cache: bool | None = None,
         logits_to_keep: int | torch.Tensor = 0,
+        star_prompt_length: int | None = None,
         **kwargs,
     ) -> TagaVLMCausalLMOutputWithPast:
         r"""
@@ -444,6 +454,8 @@ class TagaVLMForConditionalGeneration(TagaVLMPreTrainedModel, GenerationMixin):
         pixel_values (N, 3, S, S) / image_features (N, T, H): the images of all rows, row-major order.
         node_distances (B, K, K): metres between the image nodes of each row (K = most images in a row).
         labels (B, L): targets on the unexpanded prompt; expanded with ``-100`` on visual tokens.
+        star_prompt_length: the expanded prompt length L'; tokens at positions >= L' then get the
+            authors' decode-time STAR bias (``star_attention``); None (default) = no such bias.
         Returned ``logits`` / ``attention_mask`` / ``labels`` are over the expanded sequence (B, L').
         """
         kwargs.pop("return_dict", None)
@@ -458,6 +470,7 @@ class TagaVLMForConditionalGeneration(TagaVLMPreTrainedModel, GenerationMixin):
             node_distances=node_distances,
             labels=labels,
             use_cache=use_cache,
+            star_prompt_length=star_prompt_length,
             **kwargs,
         )
         expanded_labels = outputs.labels

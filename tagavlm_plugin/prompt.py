@@ -46,13 +46,51 @@ ANSWER_END = IM_END
 STOP_ANSWER = "<stop>"
 NODE_ANSWER_TEMPLATE = "<node>{index}</node>"
 
+AUTHORS_SYSTEM_PROMPT = "\n".join([
+    '# Role',
+    'You are an autonomous robot programmed for navigation tasks.',
+    '',
+    '# Core Task',
+    'Navigate between nodes on a topological map based on given instructions and visual information.',
+    '',
+    '# Context',
+    '- You operate on a topological map with historical, current, and candidate nodes',
+    '- Each node contains corresponding visual information',
+    '- Navigation instructions will be provided within <nav></nav> tags',
+    '- Node information will be provided within <node></node> tags',
+    '- Node indices will be provided within <idx></idx> tags',
+    '',
+    '# Rules',
+    '1. Analyze the navigation instructions',
+    '2. Compare visual information at different nodes',
+    '3. Select target node from candidate nodes only',
+    '4. Make navigation decisions based on instructions and visual data',
+    '',
+    '# Response Format',
+    '- If target node identified: <node>{node index}</node>',
+    '- If current node is destination: <stop>',
+    '- No other text or explanation allowed in response',
+    '',
+    '# Critical Requirements',
+    '1. ONLY use specified response formats',
+    '2. ONLY select from candidate nodes',
+    '3. NEVER add additional text or explanations',
+    '4. NEVER use any other tags or formats',
+])
+"""The system turn of the authors' ``conv_qwen_nav`` conversation (``llava/conversation.py`` of their
+release), byte for byte: the released weights were trained on it. Their template writes the
+``<|im_start|>system`` header into the text itself; :func:`chatml` adds it, so the whole prompt is
+the same bytes. It is data (what the checkpoint saw), not our wording; see ``docs/FIDELITY.md``."""
+
 _RESERVED_STRINGS = (IMAGE_PLACEHOLDER, IM_START, IM_END, ENDOFTEXT)
 """Strings that must never appear inside an instruction (they would add images or turns)."""
 
 Layout = Literal["interleaved", "images_first"]
 ActionSpace = Literal["global", "local"]
+NodeOrder = Literal["visit", "first_observation"]
 _LAYOUTS: tuple[str, ...] = ("interleaved", "images_first")
 _ACTION_SPACES: tuple[str, ...] = ("global", "local")
+_NODE_ORDERS: tuple[str, ...] = ("visit", "first_observation")
 
 
 @dataclass(frozen=True)
@@ -69,6 +107,15 @@ class PromptConfig:
     """Append a textual connectivity description (MapGPT style), the text-map ablation."""
     system_prompt: str | None = None
     """Replace the built-in system prompt (e.g. to match another checkpoint's wording)."""
+    node_order: NodeOrder = "visit"
+    """``visit``: visited nodes in order of first visit, the current node last (ours: the current slot
+    always holds the current node). ``first_observation``: visited nodes in order of first
+    observation and the last of them in the current slot, as the authors' agent does: after a
+    backtrack that slot holds another node, and the node the agent stands on is in the history;
+    candidates' views are then ordered by their observers' first observation too."""
+    normalise_instruction: bool = True
+    """Collapse runs of whitespace in the instruction to one space (ours); False keeps the text as
+    the dataset gives it, as the authors do."""
 
     def __post_init__(self) -> None:
         if self.layout not in _LAYOUTS:
@@ -77,6 +124,10 @@ class PromptConfig:
             raise ValueError(f"PromptConfig.action_space: {self.action_space!r} is not one of {list(_ACTION_SPACES)}")
         if not isinstance(self.text_map, bool):
             raise ValueError(f"PromptConfig.text_map: expected a bool, got {self.text_map!r}")
+        if self.node_order not in _NODE_ORDERS:
+            raise ValueError(f"PromptConfig.node_order: {self.node_order!r} is not one of {list(_NODE_ORDERS)}")
+        if not isinstance(self.normalise_instruction, bool):
+            raise ValueError(f"PromptConfig.normalise_instruction: expected a bool, got {self.normalise_instruction!r}")
         if self.system_prompt is not None:
             if not isinstance(self.system_prompt, str) or not self.system_prompt.strip():
                 raise ValueError("PromptConfig.system_prompt: must be a non-empty string or null")
@@ -253,30 +304,34 @@ def _text_map(nodes: list[PromptNode], topo_map: TopoMap) -> str:
     return "map:{" + "; ".join(sentences) + "}"
 
 
-def _check_instruction(instruction: str) -> str:
+def _check_instruction(instruction: str, normalise: bool = True) -> str:
     if not isinstance(instruction, str):
         raise TypeError(f"build_prompt: instruction must be a str, got {type(instruction).__name__}")
     for reserved in _RESERVED_STRINGS:
         if reserved in instruction:
             raise ValueError(f"build_prompt: instruction contains the reserved string {reserved!r}")
     # R2R instructions carry stray newlines and spaces; one line keeps the prompt stable.
-    return " ".join(instruction.split())
+    return " ".join(instruction.split()) if normalise else instruction
 
 
 def build_prompt(instruction: str, topo_map: TopoMap, config: PromptConfig | None = None) -> NavPrompt:
     """Build the INP for the map's current state; see the module docstring for the layout."""
     config = config or PromptConfig()
-    instruction = _check_instruction(instruction)
+    instruction = _check_instruction(instruction, config.normalise_instruction)
     current = topo_map.current
     if current is None:
         raise ValueError("build_prompt: the topological map is empty (call TopoMap.update first)")
-    order = topo_map.node_order()
+    by_observation = config.node_order == "first_observation"
+    order = topo_map.node_order(by_observation)
+    visited = topo_map.visited_by_observation() if by_observation else topo_map.visited
+    current_slot = visited[-1]  # == current unless by_observation after a backtrack
     nodes = []
     for i, vp in enumerate(order, start=1):
-        kind = topo_map.kind(vp)
-        if kind == "candidate":
-            image = NodeImage("views", vp, tuple(topo_map.candidate_views(vp)))
+        if not topo_map.is_visited(vp):
+            kind: NodeKind = "candidate"
+            image = NodeImage("views", vp, tuple(topo_map.candidate_views(vp, by_observation)))
         else:
+            kind = "current" if vp == current_slot else "visited"
             image = NodeImage("panorama", vp)
         nodes.append(PromptNode(i, vp, kind, image))
 
@@ -295,7 +350,10 @@ def build_prompt(instruction: str, topo_map: TopoMap, config: PromptConfig | Non
     system = config.system_prompt if config.system_prompt is not None else default_system_prompt(config)
 
     if config.action_space == "global":
-        targets = [n for n in nodes if n.kind != "current"]
+        # Every node but the one the agent stands on (by viewpoint: under first_observation the
+        # current slot may hold another node, which is then a move, and answering the index of
+        # the node stood on means stop, as in the authors' agent).
+        targets = [n for n in nodes if n.viewpoint != current]
     else:
         adjacent = topo_map.neighbours(current)
         targets = [n for n in nodes if n.viewpoint in adjacent]
@@ -346,3 +404,29 @@ def valid_answer_index(text: object, valid: Mapping[int, object]) -> int | None:
     """:func:`parse_answer` restricted to ``valid`` indices (None when unparseable or invalid)."""
     index = parse_answer(text)
     return index if index is not None and index in valid else None
+
+
+_AUTHORS_NUMBER_RE = re.compile(r"\b\d+\b")
+AUTHORS_MAX_INDEX_DIGITS = 2
+"""The authors' parser rejects a first number of 3 or more digits (as stop)."""
+
+
+def parse_answer_authors(text: object, num_nodes: int) -> int:
+    """The authors' reading of a generated answer: a prompt index 1..``num_nodes``, or 0 (stop).
+
+    "stop" anywhere in the text (any case) means stop. Otherwise, if "node" occurs, the first
+    whole number anywhere in the text is the answer when it has at most
+    :data:`AUTHORS_MAX_INDEX_DIGITS` digits and names a node (0 is stop). Anything else is stop. The
+    caller turns the index of the node stood on into stop, as they do. So ``<node>4</node> or <stop>``
+    is stop and ``node 6`` is node 6, where :func:`parse_answer` reads node 4 and nothing.
+    """
+    if not isinstance(text, str):
+        return STOP_NODE_ID
+    lowered = text.lower()
+    if "stop" in lowered or "node" not in lowered:
+        return STOP_NODE_ID
+    numbers = _AUTHORS_NUMBER_RE.findall(text)
+    if not numbers or len(numbers[0]) > AUTHORS_MAX_INDEX_DIGITS:
+        return STOP_NODE_ID
+    index = int(numbers[0])
+    return index if index <= num_nodes else STOP_NODE_ID

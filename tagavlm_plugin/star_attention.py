@@ -24,6 +24,14 @@ with ``attn_implementation=``:
 The extra forward kwargs ``node_index`` (B, L_node) and ``node_distances`` (B, K, K) flow from the
 top-level model ``forward(**kwargs)`` down to these functions. Without them, or with all STAR
 weights zero and no gradient wanted, both functions are exactly transformers' ``sdpa``.
+
+**The authors' decode-time bias** (``star_prompt_length``, off unless passed). Their attention keeps
+the prompt's (L, L) bias and, while decoding, adds its row 0 to each new query: row 0 is a text
+token, so that is ``b_h`` on every prompt key and 0 on the generated keys. Unlike ``b_h`` on a
+whole row, this changes the softmax from the second generated token on. Given the expanded prompt
+length P, queries at positions >= P get ``b_h`` on keys < P (a small (1, H, L_q, L_kv) float mask:
+decoding runs few queries at a time). We leave it off by default: a generated token is text and has
+no spatial relation; the authors' compatibility profile turns it on.
 """
 from __future__ import annotations
 
@@ -317,6 +325,44 @@ def _resolve_causal(
     return key, value, causal
 
 
+def _decode_bias(module: nn.Module, query: torch.Tensor, key: torch.Tensor, prompt_length: int | None) -> torch.Tensor | None:
+    """(1, H, L_q, L_kv) float: ``b_h`` where a query at position >= ``prompt_length`` meets a key
+    before it (the authors' decode-time bias, see the module docstring); None where it is all zero."""
+    if prompt_length is None:
+        return None
+    projection = getattr(module, STAR_ATTR, None)
+    if not isinstance(projection, nn.Linear) or projection.bias is None:
+        return None
+    query_length, key_length = query.shape[2], key.shape[2]
+    query_positions = torch.arange(key_length - query_length, key_length, device=query.device)  # (L_q,)
+    generated = query_positions >= prompt_length  # (L_q,)
+    if not bool(generated.any()):
+        return None
+    prompt_keys = torch.arange(key_length, device=query.device) < prompt_length  # (L_kv,)
+    where = (generated[:, None] & prompt_keys[None, :]).to(query.dtype)  # (L_q, L_kv)
+    return projection.bias.to(query.dtype)[None, :, None, None] * where[None, None]  # (1, H, L_q, L_kv)
+
+
+def _merge_additive(
+    attention_mask: torch.Tensor | None, extra: torch.Tensor, causal: bool, query: torch.Tensor, key: torch.Tensor
+) -> torch.Tensor:
+    """``attention_mask`` (boolean = allowed keys, float = added, None + ``causal`` = upper-left causal as
+    SDPA) as one float mask with ``extra`` added: (B or 1, H, L_q, L_kv)."""
+    dtype = query.dtype
+    if attention_mask is None:
+        base = torch.zeros(1, 1, query.shape[2], key.shape[2], dtype=dtype, device=query.device)
+        if causal:
+            allowed = torch.ones(query.shape[2], key.shape[2], dtype=torch.bool, device=query.device).tril()
+            base = base.masked_fill(~allowed, torch.finfo(dtype).min)
+    elif attention_mask.dtype == torch.bool:
+        base = torch.zeros(attention_mask.shape, dtype=dtype, device=query.device).masked_fill(
+            ~attention_mask, torch.finfo(dtype).min
+        )
+    else:
+        base = attention_mask.to(dtype)
+    return base + extra
+
+
 def _check_unsupported(kwargs: dict) -> None:
     if kwargs.get("softcap") is not None:
         raise ValueError("STAR attention does not support `softcap`")
@@ -333,6 +379,7 @@ def star_sdpa_attention_forward(
     is_causal: bool | None = None,
     node_index: torch.Tensor | None = None,
     node_distances: torch.Tensor | None = None,
+    star_prompt_length: int | None = None,
     **kwargs,
 ) -> tuple[torch.Tensor, None]:
     """Fast exact STAR attention: one fused SDPA call on q/k/v extended by K (+ alignment) dims.
@@ -347,6 +394,10 @@ def star_sdpa_attention_forward(
     """
     _check_unsupported(kwargs)
     kept_key, kept_value, causal = _resolve_causal(module, query, key, value, attention_mask, is_causal)
+    decode_bias = _decode_bias(module, query, kept_key, star_prompt_length)
+    if decode_bias is not None:
+        attention_mask = _merge_additive(attention_mask, decode_bias, causal, query, kept_key)
+        key, value, causal, is_causal = kept_key, kept_value, False, False
     rows = _star_rows(module, query, kept_key, node_index, node_distances)
     if rows is None:
         return sdpa_attention_forward(
@@ -405,6 +456,7 @@ def star_eager_attention_forward(
     is_causal: bool | None = None,
     node_index: torch.Tensor | None = None,
     node_distances: torch.Tensor | None = None,
+    star_prompt_length: int | None = None,
     **kwargs,
 ) -> tuple[torch.Tensor, None]:
     """Reference STAR attention: explicit scores + materialised (B, H, L_q, L_kv) bias + softmax.
@@ -415,6 +467,10 @@ def star_eager_attention_forward(
     """
     _check_unsupported(kwargs)
     kept_key, kept_value, causal = _resolve_causal(module, query, key, value, attention_mask, is_causal)
+    decode_bias = _decode_bias(module, query, kept_key, star_prompt_length)
+    if decode_bias is not None:
+        attention_mask = _merge_additive(attention_mask, decode_bias, causal, query, kept_key)
+        key, value, causal, is_causal = kept_key, kept_value, False, False
     rows = _star_rows(module, query, kept_key, node_index, node_distances)
     if rows is None:
         return sdpa_attention_forward(

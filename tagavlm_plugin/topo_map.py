@@ -16,6 +16,13 @@ visited nodes in order of first visit with the current node moved last, then can
 of first observation. The authors ordered visited nodes by first *observation*, which puts the
 current node in the wrong slot after a backtrack; ordering by visit avoids that.
 
+Beside the exact distances, the map keeps the distances DUET's ``FloydGraph`` reports (the authors'
+evaluation used them; :meth:`TopoMap.floyd_distance_matrix`): an edge keeps its shortest weight,
+and each time a node is stood on, ONE Floyd step runs with it as the intermediate, over the nodes
+known then. Paths that a later edge would shorten through an earlier node are never revisited, so
+FloydGraph can overestimate (e.g. when visibility is one-way); pairs it never connected read
+:data:`FLOYD_UNREACHABLE_M`, its default.
+
 Distances are maintained incrementally (at most O(K²) per update for K nodes so far, no rebuild).
 When node ``k`` becomes visited and brings new edges (all of them incident to ``k``):
 
@@ -41,6 +48,10 @@ Finite so that the STAR-Att bias never becomes inf/NaN, representable exactly in
 largest finite value is 65504: DUET's ``95959595`` overflows), and larger than any geodesic
 distance inside one Matterport3D building (the longest shortest path over all 90 R2R navigation
 graphs is 116.5 m), so "unreachable" still reads as "farther than anything reachable"."""
+
+FLOYD_UNREACHABLE_M = 95959595.0
+"""DUET ``FloydGraph``'s distance for a pair it has no path for (its dict default), kept as is
+under the authors' profile (it overflows fp16; ``star_attention.sanitize_distances`` caps it)."""
 
 NodeKind = Literal["visited", "current", "candidate"]
 
@@ -96,6 +107,8 @@ class TopoMap:
         # node -> {from_viewpoint: view_index}; ordered by visit rank on read
         self._seen_from: dict[str, dict[str, int]] = {}
         self._dist = np.full((_INITIAL_CAPACITY, _INITIAL_CAPACITY), np.inf)  # (C, C) metres
+        # DUET FloydGraph semantics (see the module docstring); diagonal kept at inf as its table does.
+        self._floyd = np.full((_INITIAL_CAPACITY, _INITIAL_CAPACITY), np.inf)  # (C, C) metres
 
     # ------------------------------------------------------------------ building the map
     def update(self, viewpoint: str, position: Sequence[float] | np.ndarray, candidates: Sequence[CandidateObs]) -> None:
@@ -121,11 +134,29 @@ class TopoMap:
             if weight < old:  # DUET keeps the shortest of repeated edges
                 self._adjacency[viewpoint][cand.viewpoint] = weight
                 self._adjacency[cand.viewpoint][viewpoint] = weight
+            self._floyd_edge(k, c, weight)
         if viewpoint not in self._visit_rank:
             self._visit_rank[viewpoint] = len(self._visit_order)
             self._visit_order.append(viewpoint)
         self._current = viewpoint
         self._relax_through(viewpoint)
+        self._floyd_step(k)
+
+    def _floyd_edge(self, a: int, b: int, weight: float) -> None:
+        """FloydGraph ``add_edge``: the edge lowers the pair's distance if shorter (a path or an edge)."""
+        if weight < self._floyd[a, b]:
+            self._floyd[a, b] = self._floyd[b, a] = weight
+
+    def _floyd_step(self, k: int) -> None:
+        """FloydGraph ``update(k)``: one relaxation through ``k`` over every known pair.
+
+        Entries involving ``k`` cannot change in the pass (its own diagonal is inf), so the
+        element order of DUET's double loop does not matter and one vectorised minimum equals it.
+        """
+        n = len(self._ids)
+        f = self._floyd[:n, :n]  # (K, K) view
+        np.minimum(f, f[:, k : k + 1] + f[k : k + 1, :], out=f)  # (K, 1) + (1, K) -> (K, K)
+        np.fill_diagonal(f, np.inf)
 
     def _add_node(self, viewpoint: str, position: np.ndarray) -> int:
         idx = self._index.get(viewpoint)
@@ -136,6 +167,9 @@ class TopoMap:
             grown = np.full((2 * idx, 2 * idx), np.inf)
             grown[:idx, :idx] = self._dist
             self._dist = grown
+            grown_floyd = np.full((2 * idx, 2 * idx), np.inf)
+            grown_floyd[:idx, :idx] = self._floyd
+            self._floyd = grown_floyd
         self._index[viewpoint] = idx
         self._ids.append(viewpoint)
         self._positions.append(position)
@@ -177,6 +211,11 @@ class TopoMap:
             return []
         return [vp for vp in self._visit_order if vp != self._current] + [self._current]
 
+    def visited_by_observation(self) -> list[str]:
+        """Visited nodes (the current one included) in order of first observation, the authors' order:
+        DUET's ``GraphMap.node_positions`` keys that are visited. The current node is not moved."""
+        return [vp for vp in self._ids if vp in self._visit_rank]
+
     @property
     def history(self) -> list[str]:
         """Visited nodes other than the current one, in order of first visit."""
@@ -187,9 +226,14 @@ class TopoMap:
         """Observed, never visited nodes in order of first observation."""
         return [vp for vp in self._ids if vp not in self._visit_rank]
 
-    def node_order(self) -> list[str]:
-        """Prompt order: visited (current last) then candidates. Prompt id of ``order[i]`` is ``i + 1``."""
-        return self.visited + self.candidates
+    def node_order(self, by_observation: bool = False) -> list[str]:
+        """Prompt order: visited (current last) then candidates. Prompt id of ``order[i]`` is ``i + 1``.
+
+        ``by_observation``: visited nodes in order of first observation instead (the authors' order,
+        :meth:`visited_by_observation`), candidates unchanged.
+        """
+        visited = self.visited_by_observation() if by_observation else self.visited
+        return visited + self.candidates
 
     def kind(self, viewpoint: str) -> NodeKind:
         """``"current"``, ``"visited"`` or ``"candidate"``; KeyError naming an unknown node."""
@@ -217,10 +261,13 @@ class TopoMap:
         self._require(viewpoint)
         return dict(self._adjacency[viewpoint])
 
-    def candidate_views(self, viewpoint: str) -> list[tuple[str, int]]:
-        """``(from_viewpoint, view_index)`` for every visited node that saw ``viewpoint``, in visit order."""
+    def candidate_views(self, viewpoint: str, by_observation: bool = False) -> list[tuple[str, int]]:
+        """``(from_viewpoint, view_index)`` for every visited node that saw ``viewpoint``, in visit order
+        (``by_observation``: in the observers' order of first observation, as the authors do)."""
         self._require(viewpoint)
         seen = self._seen_from[viewpoint]
+        if by_observation:
+            return sorted(seen.items(), key=lambda item: self._index[item[0]])
         return sorted(seen.items(), key=lambda item: self._visit_rank[item[0]])
 
     # ------------------------------------------------------------------ distances and paths
@@ -238,6 +285,17 @@ class TopoMap:
         idx = np.array([self._require(vp) for vp in order], dtype=np.int64)  # (N,)
         sub = self._dist[np.ix_(idx, idx)].copy()  # (N, N)
         sub[~np.isfinite(sub)] = unreachable
+        np.fill_diagonal(sub, 0.0)
+        return sub
+
+    def floyd_distance_matrix(self, order: Sequence[str] | None = None) -> np.ndarray:
+        """(N, N) float64 metres between ``order`` as DUET's ``FloydGraph.distance`` gives them: 0 on the
+        diagonal, :data:`FLOYD_UNREACHABLE_M` for pairs it never connected (see the module docstring)."""
+        if order is None:
+            order = self.node_order()
+        idx = np.array([self._require(vp) for vp in order], dtype=np.int64)  # (N,)
+        sub = self._floyd[np.ix_(idx, idx)].copy()  # (N, N)
+        sub[~np.isfinite(sub)] = FLOYD_UNREACHABLE_M
         np.fill_diagonal(sub, 0.0)
         return sub
 
@@ -345,6 +403,15 @@ class TopoMap:
         for vp in topo._visit_order:
             k = topo._index[vp]
             np.minimum(d, d[:, k : k + 1] + d[k : k + 1, :], out=d)  # (K, K)
+        # FloydGraph's values depend on the order of updates, which the snapshot does not keep:
+        # replay the first visits in order, each adding its edges and then its Floyd step. Exact
+        # for walks without revisits whose edges were seen from both ends (SAP samples: ground-truth
+        # prefixes); the authors' profile, which reads these values, is an evaluation setting.
+        for vp in topo._visit_order:
+            k = topo._index[vp]
+            for nb, w in topo._adjacency[vp].items():
+                topo._floyd_edge(k, topo._index[nb], w)
+            topo._floyd_step(k)
         return topo
 
     def __repr__(self) -> str:

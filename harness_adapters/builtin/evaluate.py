@@ -210,9 +210,14 @@ def run_evaluation(cfg: EvalConfig, stream=None) -> EvalOutcome:
     env = R2RBatchEnv(data_dir, cfg.split, batch_size=cfg.batch_size)
     items = env.data if cfg.max_episodes is None else env.data[:cfg.max_episodes]
     agent = build_agent(cfg.agent, cfg, env)
+    # An agent with a compatibility profile (TagaVLM: compat + every switch) reports it resolved.
+    report = getattr(agent, "fidelity_report", None)
+    fidelity = report() if callable(report) else None
 
     output.mkdir(parents=True, exist_ok=True)
     record = to_dict(cfg)
+    if fidelity is not None:
+        record["fidelity"] = fidelity
     record["data_dir"] = str(data_dir)
     record["output"] = str(output)
     _write_json_atomic(output / RUN_FILE, record)
@@ -252,6 +257,8 @@ def run_evaluation(cfg: EvalConfig, stream=None) -> EvalOutcome:
     if has_gt and ordered:
         metrics.update(aggregate([r["metrics"] for r in ordered]))
         metrics["official"] = aggregate_official([r["official"] for r in ordered])
+    if fidelity is not None:
+        metrics["fidelity"] = fidelity
     _write_json_atomic(output / METRICS_FILE, metrics)
     print(_summary_table(metrics), file=stream)
     return EvalOutcome(output=output, episodes=len(ordered), newly_run=len(todo),
