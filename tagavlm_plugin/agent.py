@@ -191,9 +191,8 @@ class TagaVLMAgentConfig:
             from .config_utils import from_dict
 
             self.fidelity = from_dict(FidelityOptions, self.fidelity, "fidelity")
-        self.fidelity = dataclasses.replace(self.fidelity, **{
-            f.name: profile[f.name] for f in dataclasses.fields(FidelityOptions) if getattr(self.fidelity, f.name) is None
-        })
+        unset = [f.name for f in dataclasses.fields(FidelityOptions) if getattr(self.fidelity, f.name) is None]
+        self.fidelity = dataclasses.replace(self.fidelity, **{name: profile[name] for name in unset})
         if self.decode is None:
             self.decode = profile["decode"]
         if self.budget_fallback is None:
@@ -500,7 +499,8 @@ class TagaVLMAgent(NavAgent):
             distances = distances.to(torch.float16).to(torch.float32)
         return distances
 
-    def _visual_tokens(self, states: list[_EpisodeState], prompts: list[NavPrompt], pooled: bool = True) -> torch.Tensor:
+    def _visual_tokens(self, states: list[_EpisodeState], prompts: list[NavPrompt],
+                       pooled: bool = True) -> torch.Tensor:
         """(N, T, H) visual tokens of every node of every prompt, encoding only cache misses."""
         missing: dict[tuple[str, NodeImage], list[_EpisodeState]] = {}
         for st, prompt in zip(states, prompts):

@@ -325,7 +325,9 @@ def _resolve_causal(
     return key, value, causal
 
 
-def _decode_bias(module: nn.Module, query: torch.Tensor, key: torch.Tensor, prompt_length: int | None) -> torch.Tensor | None:
+def _decode_bias(
+    module: nn.Module, query: torch.Tensor, key: torch.Tensor, prompt_length: int | None
+) -> torch.Tensor | None:
     """(1, H, L_q, L_kv) float: ``b_h`` where a query at position >= ``prompt_length`` meets a key
     before it (the authors' decode-time bias, see the module docstring); None where it is all zero."""
     if prompt_length is None:

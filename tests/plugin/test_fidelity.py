@@ -9,6 +9,7 @@ slot therefore shows C while the agent stands on B.
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 
@@ -24,7 +25,12 @@ from tagavlm_plugin.image_stores import ImageStore
 from tagavlm_plugin.modeling import TagaVLMForConditionalGeneration
 from tagavlm_plugin.presets import TINY_IMAGE_TOKEN_ID, TINY_SPECIAL_TOKENS, tiny_config, tiny_tokenizer
 from tagavlm_plugin.prompt import AUTHORS_SYSTEM_PROMPT, build_prompt, parse_answer, parse_answer_authors
-from tagavlm_plugin.star_attention import STAR_EAGER, STAR_SDPA, star_eager_attention_forward, star_sdpa_attention_forward
+from tagavlm_plugin.star_attention import (
+    STAR_EAGER,
+    STAR_SDPA,
+    star_eager_attention_forward,
+    star_sdpa_attention_forward,
+)
 from tagavlm_plugin.topo_map import FLOYD_UNREACHABLE_M, CandidateObs, TopoMap
 
 AUTHORS_SYSTEM_SHA256 = "0c8c95ca999ef8cff3dcd8b5a90bb3d061c54c03981dda4242bbe35b652c5df7"
@@ -114,7 +120,7 @@ def prompt_of(agent: TagaVLMAgent):
 
 
 def test_profiles_name_every_switch_and_resolve():
-    names = {f.name for f in __import__("dataclasses").fields(FidelityOptions)} | {"decode", "budget_fallback"}
+    names = {f.name for f in dataclasses.fields(FidelityOptions)} | {"decode", "budget_fallback"}
     assert set(PROFILES["ours"]) == set(PROFILES["authors"]) == names
     ours = TagaVLMAgentConfig()
     assert ours.compat == "ours" and ours.decode == "constrained" and ours.budget_fallback == "best_scored"
@@ -430,7 +436,7 @@ def test_generate_never_emits_the_image_placeholder(model):
 
 def _bytes_to_unicode() -> dict[int, str]:
     """GPT-2's byte -> printable symbol table (the byte-level alphabet of the tiny tokenizer)."""
-    printable = list(range(ord("!"), ord("~") + 1)) + list(range(ord("¡"), ord("¬") + 1)) + list(range(ord("®"), ord("ÿ") + 1))
+    printable = [*range(ord("!"), ord("~") + 1), *range(ord("¡"), ord("¬") + 1), *range(ord("®"), ord("ÿ") + 1)]
     symbols = printable[:]
     extra = 0
     for b in range(256):
@@ -514,7 +520,8 @@ def test_end_to_end_authors_walk_with_a_backtrack(released_layout_model):
     assert pixels.shape == (4, 3, SIGLIP_SIZE, SIGLIP_SIZE)
     centre, band = SIGLIP_SIZE // 2, SIGLIP_SIZE // 8
     for k, vp in enumerate(["A", "B", "C"]):
-        torch.testing.assert_close(pixels[k, :, centre, centre], torch.tensor([siglip_value(c) for c in colour(("pano", vp))]))
+        level = colour(("pano", vp))
+        torch.testing.assert_close(pixels[k, :, centre, centre], torch.tensor([siglip_value(c) for c in level]))
         torch.testing.assert_close(pixels[k, :, band // 2, centre], torch.full((3,), siglip_value(PAD_LEVEL)))
     left, right = SIGLIP_SIZE // 4, 3 * SIGLIP_SIZE // 4
     for col, observer in ((left, "B"), (right, "C")):
