@@ -103,7 +103,9 @@ def test_a_bad_agent_option_is_named(tmp_path):
     from harness_adapters.builtin.tagavlm_factory import agent_config_from_eval_config
     from tagavlm_plugin.config_utils import ConfigError
 
-    text = (CONFIG_DIR / "r2r_val_unseen_tagavlm_0.5b.yaml").read_text().replace("decode: constrained", "decode: beam")
+    text = (CONFIG_DIR / "r2r_val_unseen_tagavlm_0.5b.yaml").read_text()
+    assert "\n  compat: authors\n" in text
+    text = text.replace("\n  compat: authors\n", "\n  compat: authors\n  decode: beam\n")
     bad = tmp_path / "bad.yaml"
     bad.write_text(text)
     with pytest.raises(ConfigError, match="agent_options.decode"):
