@@ -476,6 +476,9 @@ def _run_evaluation(cfg: EvalConfig, stream: Any, ctx: Any) -> EvalOutcome:
             return agent
 
         agent = ctx.step(make_agent)
+        # An agent with a compatibility profile (TagaVLM: compat + every switch) reports it resolved.
+        report = getattr(agent, "fidelity_report", None)
+        fidelity = report() if callable(report) else None
         required = RECORD_KEYS + (GT_RECORD_KEYS if prep.has_gt else ())
 
         def start() -> dict[str, dict]:
@@ -485,6 +488,8 @@ def _run_evaluation(cfg: EvalConfig, stream: Any, ctx: Any) -> EvalOutcome:
             record["data_dir"] = str(prep.data_dir)
             record["output"] = str(prep.output)
             record["fingerprint"] = prep.fingerprint
+            if fidelity is not None:
+                record["fidelity"] = fidelity
             _write_json_atomic(prep.output / RUN_FILE, record)
             return _fold_rank_files(prep, required)
 
@@ -532,6 +537,8 @@ def _run_evaluation(cfg: EvalConfig, stream: Any, ctx: Any) -> EvalOutcome:
         if prep.has_gt:
             metrics.update(aggregate([r["metrics"] for r in ordered]))
             metrics["official"] = aggregate_official([r["official"] for r in ordered])
+        if fidelity is not None:
+            metrics["fidelity"] = fidelity
         _write_json_atomic(prep.output / METRICS_FILE, metrics)
     finally:
         folder.release()
