@@ -41,16 +41,22 @@ Usage::
     views = renderer.render_discrete(texture, pose)   # (36, 480, 640, 3) uint8, texture channel order
 
 The eye-ray grid of a camera is a constant (built once); per viewpoint only the rotation changes, so
-the 36 views are one batched sampling call (``torch.nn.functional.grid_sample`` over a face atlas
-with one texel of edge replication around every face, which is exactly CLAMP_TO_EDGE).
+the 36 views are one batched sampling call over a face atlas with one texel of edge replication
+around every face, which is exactly CLAMP_TO_EDGE. Two backends compute it (``SkyboxRenderer(...,
+backend=)``): ``torch`` (elementwise passes and ``torch.nn.functional.grid_sample``; CPU or CUDA, any
+texture, the reference) and ``numba`` (:mod:`.skybox_kernel`, one fused CPU pass per pixel straight
+to uint8, ~5-10x faster on CPU; optional dependency, the ``render`` extra). ``auto`` takes numba on
+CPU when it is importable. Float textures (:meth:`SkyboxRenderer.sample`) always go through torch.
 """
 from __future__ import annotations
 
+import importlib
 import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Sequence
+from types import ModuleType
+from typing import Iterator, Literal, Sequence
 
 import numpy as np
 import torch
@@ -78,6 +84,13 @@ MAX_UINT8 = 255.0
 
 POSE_SIZE = 16
 """A connectivity ``pose`` is a row-major 4x4 matrix."""
+
+BACKENDS = ("auto", "numba", "torch")
+"""Sampling backends of :class:`SkyboxRenderer`: ``auto`` = numba on CPU when importable, else torch."""
+Backend = Literal["auto", "numba", "torch"]
+
+KERNEL_MODULE = "tagavlm_plugin.skybox_kernel"
+"""The numba kernel's module, imported on first need (importing numba costs ~0.5 s)."""
 
 VIEW_CHUNK = 12
 """Views sampled per ``grid_sample`` call: bounds the float temporaries (12 views at 640x480 are
@@ -195,15 +208,19 @@ def cube_face_directions(face_size: int) -> np.ndarray:
 
 
 class CubeTexture:
-    """Six cube faces as a padded face atlas ``(1, C, 6·(S+2), S+2)`` float32 (C = 3 for images).
+    """Six cube faces, each with one replicated texel around it (``ATLAS_PAD``), built once per viewpoint.
 
-    Atlas block ``k`` holds strip face ``k`` (so block order = ``STRIP_TO_GL_TARGET``) with one
-    replicated texel around it (``ATLAS_PAD``). Channel order is whatever the source array had.
+    ``padded`` is ``(6, S+2, S+2, C)`` in the source dtype (uint8 images: what the numba kernel reads);
+    :attr:`atlas` is the torch path's face atlas ``(1, C, 6·(S+2), S+2)`` float32 on ``device``, made on
+    first use (a numba-only renderer never pays for it). Face ``k`` is strip face ``k`` (order
+    ``STRIP_TO_GL_TARGET``); channel order is whatever the source array had.
     """
 
-    def __init__(self, atlas: torch.Tensor, face_size: int) -> None:
-        self.atlas = atlas
-        self.face_size = int(face_size)
+    def __init__(self, padded: np.ndarray, device: str | torch.device = "cpu") -> None:
+        self.padded = padded
+        self.face_size = int(padded.shape[1]) - 2 * ATLAS_PAD
+        self._device = torch.device(device)
+        self._atlas: torch.Tensor | None = None
 
     @classmethod
     def from_strip(cls, strip: np.ndarray, device: str | torch.device = "cpu") -> "CubeTexture":
@@ -237,17 +254,25 @@ class CubeTexture:
 
     @classmethod
     def _from_face_stack(cls, faces: np.ndarray, device: str | torch.device) -> "CubeTexture":
-        # Pad and reorder in the source dtype (uint8: a quarter of the bytes), convert to float once.
         pad = ((0, 0), (ATLAS_PAD, ATLAS_PAD), (ATLAS_PAD, ATLAS_PAD), (0, 0))
-        padded = np.pad(faces, pad, mode="edge")  # (6, S+2, S+2, C), edge replication = CLAMP_TO_EDGE
-        size, channels = faces.shape[1], faces.shape[-1]
-        rows = np.ascontiguousarray(padded.transpose(3, 0, 1, 2)).reshape(1, channels, -1, size + 2 * ATLAS_PAD)
-        atlas = torch.from_numpy(rows).to(device).float()  # (1, C, 6·(S+2), S+2)
-        return cls(atlas, size)
+        return cls(np.pad(faces, pad, mode="edge"), device)  # (6, S+2, S+2, C), edge replication = CLAMP_TO_EDGE
 
     @property
     def device(self) -> torch.device:
-        return self.atlas.device
+        return self._device
+
+    @property
+    def channels(self) -> int:
+        return int(self.padded.shape[-1])
+
+    @property
+    def atlas(self) -> torch.Tensor:
+        """The torch path's ``(1, C, 6·(S+2), S+2)`` float32 atlas (reordered in the source dtype, converted once)."""
+        if self._atlas is None:
+            rows = np.ascontiguousarray(self.padded.transpose(3, 0, 1, 2)).reshape(
+                1, self.channels, -1, self.face_size + 2 * ATLAS_PAD)
+            self._atlas = torch.from_numpy(rows).to(self._device).float()
+        return self._atlas
 
 
 def sample_cube(texture: CubeTexture, directions: torch.Tensor) -> torch.Tensor:
@@ -291,30 +316,78 @@ def _atlas_grid(x: torch.Tensor, y: torch.Tensor, z: torch.Tensor, face_size: in
     return grid
 
 
+_KERNEL: ModuleType | None = None
+_KERNEL_ERROR: str | None = None
+
+
+def numba_kernel() -> ModuleType | None:
+    """The numba kernel module, imported once; ``None`` when numba is not importable (see the reason below)."""
+    global _KERNEL, _KERNEL_ERROR
+    if _KERNEL is None and _KERNEL_ERROR is None:
+        try:
+            _KERNEL = importlib.import_module(KERNEL_MODULE)
+        except ImportError as exc:
+            _KERNEL_ERROR = f"{type(exc).__name__}: {exc}"
+    return _KERNEL
+
+
+def numba_unavailable_reason() -> str | None:
+    """Why the numba backend cannot be used (``None`` when it can)."""
+    return None if numba_kernel() is not None else _KERNEL_ERROR
+
+
 class SkyboxRenderer:
     """Perspective views of a :class:`CubeTexture` as MatterSim renders them (see the module docstring).
 
     The eye-ray grid is built once per renderer (camera constant); :meth:`render` takes any batch of
-    headings/elevations for one viewpoint and samples them in one call per ``VIEW_CHUNK`` views.
+    headings/elevations for one viewpoint and samples them in one call per ``VIEW_CHUNK`` views (torch)
+    or one fused kernel launch (numba, on ``torch.get_num_threads()`` threads). ``backend`` is
+    ``"auto"`` (numba on CPU when importable, else torch), ``"numba"`` (CPU only; refused with the
+    reason when numba is missing) or ``"torch"``; :attr:`backend` is the resolved one. The numba
+    backend renders 3-channel uint8 textures; others (float fields, other channel counts) go through
+    torch under ``auto`` and are refused under ``numba``.
     """
 
-    def __init__(self, camera: Camera | None = None, device: str | torch.device = "cpu") -> None:
+    def __init__(self, camera: Camera | None = None, device: str | torch.device = "cpu",
+                 backend: Backend = "auto") -> None:
         self.camera = camera if camera is not None else Camera()
         self.device = torch.device(device)
+        if backend not in BACKENDS:
+            raise ValueError(f"renderer backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+        if backend == "numba" and self.device.type != "cpu":
+            raise ValueError(f"the numba renderer backend runs on CPU, not on {self.device}; use backend='torch'")
+        if backend == "numba" and numba_kernel() is None:
+            raise ValueError(f"the numba renderer backend needs numba (pip install 'tagavlm-plugin[render]'): "
+                             f"{numba_unavailable_reason()}")
+        use_numba = backend == "numba" or (backend == "auto" and self.device.type == "cpu"
+                                           and numba_kernel() is not None)
+        self.backend: Literal["numba", "torch"] = "numba" if use_numba else "torch"
+        self._strict_numba = backend == "numba"
         rays = eye_rays(self.camera)
+        self._np_ray_x = np.ascontiguousarray(rays[0, :, 0], dtype=np.float32)
+        self._np_ray_y = np.ascontiguousarray(rays[:, 0, 1], dtype=np.float32)
         # d = (X[col], Y[row], -1): the grid is separable, so each direction component of a view is
         # one broadcast multiply-add of two vectors (no (H*W, 3) matmul, no strided planes).
-        self._ray_x = torch.from_numpy(rays[0, :, 0]).to(self.device, torch.float32).view(1, 1, -1)
-        self._ray_y = torch.from_numpy(rays[:, 0, 1]).to(self.device, torch.float32).view(1, -1, 1)
+        self._ray_x = torch.from_numpy(self._np_ray_x).to(self.device).view(1, 1, -1)
+        self._ray_y = torch.from_numpy(self._np_ray_y).to(self.device).view(1, -1, 1)
 
     def rotations(self, pose: Sequence[float] | np.ndarray, headings: Sequence[float],
                   elevations: Sequence[float]) -> torch.Tensor:
         """``(N, 3, 3)`` matrices ``Q = Mᵀ`` taking eye rays to cube sampling directions (``v = Q·d``)."""
+        return torch.from_numpy(self._rotation_array(pose, headings, elevations)).to(self.device)
+
+    @staticmethod
+    def _rotation_array(pose: Sequence[float] | np.ndarray, headings: Sequence[float],
+                        elevations: Sequence[float]) -> np.ndarray:
+        """:meth:`rotations` as a float32 numpy array (what both backends sample with)."""
         rotation = pose_rotation(pose)
         if len(headings) != len(elevations):
             raise ValueError(f"got {len(headings)} headings but {len(elevations)} elevations")
         mats = [model_view(rotation, float(h), float(e)).T for h, e in zip(headings, elevations)]
-        return torch.from_numpy(np.stack(mats)).to(self.device, torch.float32)
+        array = np.stack(mats).astype(np.float32) if mats else np.empty((0, 3, 3), dtype=np.float32)
+        if not np.isfinite(array).all():
+            raise ValueError("pose, headings and elevations must be finite numbers")
+        return array
 
     def _sample_chunks(self, texture: CubeTexture, pose: Sequence[float] | np.ndarray, headings: Sequence[float],
                        elevations: Sequence[float]) -> Iterator[tuple[int, torch.Tensor]]:
@@ -323,7 +396,7 @@ class SkyboxRenderer:
             raise ValueError(f"texture is on {texture.device} but the renderer on {self.device}")
         q = self.rotations(pose, headings, elevations)
         cam = self.camera
-        channels = texture.atlas.shape[1]
+        channels = texture.channels
         for start in range(0, q.shape[0], VIEW_CHUNK):
             chunk = q[start:start + VIEW_CHUNK]
             n = chunk.shape[0]
@@ -345,12 +418,38 @@ class SkyboxRenderer:
 
         GL converts the filtered value to 8 bits by rounding to nearest, as done here.
         """
+        kernel = self._kernel_for(texture)
+        if kernel is not None:
+            return self._render_numba(kernel, texture, pose, headings, elevations)
         cam = self.camera
-        out = torch.empty((len(headings), cam.height, cam.width, texture.atlas.shape[1]), dtype=torch.uint8,
+        out = torch.empty((len(headings), cam.height, cam.width, texture.channels), dtype=torch.uint8,
                           device=self.device)
         for start, image in self._sample_chunks(texture, pose, headings, elevations):
             out[start:start + image.shape[0]] = image.round().clamp_(0.0, MAX_UINT8).to(torch.uint8)
         return out
+
+    def _kernel_for(self, texture: CubeTexture) -> ModuleType | None:
+        """The numba kernel when this renderer uses it for ``texture``, else ``None`` (torch path)."""
+        kernel = numba_kernel()
+        if self.backend != "numba" or kernel is None:
+            return None
+        fits = texture.padded.dtype == np.uint8 and texture.channels == kernel.CHANNELS
+        if not fits and self._strict_numba:
+            raise ValueError(f"the numba renderer backend renders {kernel.CHANNELS}-channel uint8 textures, "
+                             f"got {texture.padded.dtype} with {texture.channels} channels; use backend='auto'")
+        return kernel if fits else None
+
+    def _render_numba(self, kernel: ModuleType, texture: CubeTexture, pose: Sequence[float] | np.ndarray,
+                      headings: Sequence[float], elevations: Sequence[float]) -> torch.Tensor:
+        """:meth:`render` through the fused kernel: one launch for all views, uint8 written directly."""
+        if texture.device.type != "cpu":
+            raise ValueError(f"texture is on {texture.device} but the numba renderer backend runs on CPU")
+        q = self._rotation_array(pose, headings, elevations)
+        cam = self.camera
+        out = np.empty((q.shape[0], cam.height, cam.width, texture.channels), dtype=np.uint8)
+        atlas = np.ascontiguousarray(texture.padded)
+        kernel.render_rgb(atlas, q, self._np_ray_x, self._np_ray_y, out, torch.get_num_threads())
+        return torch.from_numpy(out)
 
     def render_discrete(self, texture: CubeTexture, pose: Sequence[float] | np.ndarray,
                         view_indices: Sequence[int] | None = None) -> torch.Tensor:

@@ -32,6 +32,7 @@ from tagavlm_plugin.skybox_renderer import (
     eye_rays,
     faces_to_strip,
     look_direction,
+    numba_kernel,
     pose_rotation,
 )
 
@@ -102,8 +103,11 @@ def _read_rgb(path: Path) -> np.ndarray:
         return np.asarray(img.convert("RGB"))
 
 
+@pytest.mark.parametrize("backend", ("torch", "numba"))
 @pytest.mark.parametrize("variant", REF_VARIANTS)
-def test_matches_mattersim_reference(data_dir: Path, variant: str) -> None:
+def test_matches_mattersim_reference(data_dir: Path, variant: str, backend: str) -> None:
+    if backend == "numba" and numba_kernel() is None:
+        pytest.skip("numba is not installed (the 'render' extra): only the torch path is checked")
     folder = _ref_dir(data_dir)
     meta = json.loads((folder / "meta.json").read_text())
     assert tuple(meta["camera"]["setCameraResolution"]) == (640, 480)
@@ -114,8 +118,8 @@ def test_matches_mattersim_reference(data_dir: Path, variant: str) -> None:
         heading, elevation = discrete_view_angles(item["viewIndex"])
         assert heading == pytest.approx(item["heading"]) and elevation == pytest.approx(item["elevation"])
     texture = CubeTexture.from_strip(_read_rgb(folder / f"input_{variant}_decoded.png"))
-    views = SkyboxRenderer(camera).render(texture, meta["pose_row_major_4x4"], [r["heading"] for r in renders],
-                                          [r["elevation"] for r in renders]).numpy()
+    views = SkyboxRenderer(camera, backend=backend).render(
+        texture, meta["pose_row_major_4x4"], [r["heading"] for r in renders], [r["elevation"] for r in renders]).numpy()
     for image, item in zip(views, renders):
         diff = np.abs(image.astype(np.int16) - _read_rgb(folder / item["file"]).astype(np.int16))
         within = (diff <= WITHIN_TOLERANCE).all(axis=-1).mean()
@@ -189,7 +193,7 @@ def test_render_rounds_the_float_sample() -> None:
     rng = np.random.default_rng(4)
     strip = rng.integers(0, 256, (16, 96, 3), dtype=np.uint8)
     texture = CubeTexture.from_strip(strip)
-    renderer = SkyboxRenderer(SMALL_CAMERA)
+    renderer = SkyboxRenderer(SMALL_CAMERA, backend="torch")  # the fast path: test_rendering_fast.py
     headings, elevations = [0.3, 2.0, -1.0], [0.1, -0.6, 0.5]
     expected = renderer.sample(texture, np.eye(3), headings, elevations).round().to(torch.uint8)
     assert torch.equal(renderer.render(texture, np.eye(3), headings, elevations), expected)
