@@ -1,17 +1,23 @@
-"""Skybox renderer throughput: one viewpoint's 36 discrete views, per stage, CPU (and CUDA when present).
+"""Skybox renderer throughput: one viewpoint's 36 discrete views, per stage and backend, CPU (and CUDA when present).
 
 Run from the repository root::
 
     .venv/bin/python benchmarks/rendering.py              # 640x480, the simulator's camera
     .venv/bin/python benchmarks/rendering.py --quick      # 160x120, one timed run: seconds (CI smoke run)
     .venv/bin/python benchmarks/rendering.py --skybox path/to/{vp}_skybox_small.jpg --threads 2
+    .venv/bin/python benchmarks/rendering.py --no-compile-check  # skip the cold-JIT subprocess runs
 
 Stages of one viewpoint, as ``tagavlm render-views`` and the ``skybox_render`` store run them:
 
 * ``decode``: the ``_skybox_small.jpg`` strip (six 512-px faces, JPEG quality 95) to a uint8 array (PIL);
-* ``texture``: the face atlas (``CubeTexture.from_strip``, includes the copy to the device);
+* ``texture``: the padded faces (``CubeTexture.from_strip``; for torch also the float atlas on the device);
 * ``sampling``: the 36 views (``SkyboxRenderer.render_discrete``; on CUDA synchronised, copy back included);
 * ``encode``: the 36 views as JPEG quality 95 (the folder layout; the HDF5 layout skips it).
+
+CPU runs both backends side by side (``torch``: elementwise passes + ``grid_sample``; ``numba``: the
+fused kernel, when numba is installed). The numba kernel is compiled on a process's first call, or
+loaded from numba's on-disk cache: the in-process first call is printed, and (full runs) two fresh
+subprocesses sharing an empty ``NUMBA_CACHE_DIR`` measure the cold compile and the cached load.
 
 The reference is MatterSim itself: a warm 36-view sweep with OSMesa on 2 CPU cores takes about
 ``SIMULATOR_SWEEP_S`` (issue 17); the targets are to match it on CPU (decode + texture + sampling)
@@ -24,7 +30,9 @@ from __future__ import annotations
 import argparse
 import io
 import os
+import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,6 +51,7 @@ from tagavlm_plugin.skybox_renderer import (  # noqa: E402
     CubeTexture,
     SkyboxRenderer,
     faces_to_strip,
+    numba_kernel,
     write_strip_jpeg,
 )
 
@@ -110,29 +119,86 @@ def encode_all(views: np.ndarray) -> int:
     return total
 
 
-def run_device(device: str, data: bytes, camera: Camera, repeats: int) -> dict[str, Timing]:
+def run_backend(device: str, backend: str, data: bytes, camera: Camera, repeats: int) -> dict[str, Timing]:
+    """Per-stage times of one viewpoint; the warm-up of ``sampling`` is the first call (``first call``)."""
     sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
-    renderer = SkyboxRenderer(camera, device=device)
+    renderer = SkyboxRenderer(camera, device=device, backend=backend)  # type: ignore[arg-type]
+
+    def texture_stage() -> CubeTexture:
+        texture = CubeTexture.from_strip(strip, device)
+        if backend == "torch":
+            texture.atlas  # noqa: B018 - the torch path's float atlas is part of its per-viewpoint cost
+        return texture
+
     t_decode, strip = best_time(lambda: decode(data), repeats, sync)
-    t_texture, texture = best_time(lambda: CubeTexture.from_strip(strip, device), repeats, sync)
+    t_texture, texture = best_time(texture_stage, repeats, sync)
+    start, start_cpu = time.perf_counter(), time.process_time()
+    renderer.render_discrete(texture, POSE)
+    sync()
+    t_first = Timing(time.perf_counter() - start, time.process_time() - start_cpu)
     t_sampling, views = best_time(lambda: renderer.render_discrete(texture, POSE).cpu().numpy(), repeats, sync)
     t_encode, _ = best_time(lambda: encode_all(views), max(1, repeats // 2), sync)
-    return {"decode": t_decode, "texture": t_texture, "sampling": t_sampling, "encode": t_encode}
+    return {"decode": t_decode, "texture": t_texture, "sampling": t_sampling, "encode": t_encode,
+            "first call": t_first}
 
 
-def report(device: str, times: dict[str, Timing], camera: Camera, target_s: float) -> None:
+RENDER_STAGES = ("decode", "texture", "sampling")
+"""The stages the target counts (a viewpoint's views as arrays, as the HDF5 layout and the store use them)."""
+
+
+def report(device: str, runs: dict[str, dict[str, Timing]], camera: Camera, target_s: float) -> None:
+    """One table: a column pair (wall, CPU seconds per viewpoint) per backend, stages as rows."""
     print(f"\n{device}: one viewpoint, {NUM_VIEWS} views at {camera.width}x{camera.height}")
-    print(f"  {'stage':<10} {'wall s/vp':>10} {'views/s':>9} {'cpu s/vp':>9}")
-    for stage, t in times.items():
-        print(f"  {stage:<10} {t.wall:>10.4f} {NUM_VIEWS / t.wall:>9.1f} {t.cpu:>9.4f}")
-    render = sum(times[k].wall for k in ("decode", "texture", "sampling"))
-    render_cpu = sum(times[k].cpu for k in ("decode", "texture", "sampling"))
-    print(f"  decode+texture+sampling: {render:.4f} s/viewpoint wall ({NUM_VIEWS / render:.1f} views/s), "
-          f"{render_cpu:.4f} s CPU; with encode {render + times['encode'].wall:.4f} s wall")
+    names = list(runs)
+    print(f"  {'stage':<26}" + "".join(f" {name + ' wall':>13} {'cpu':>8}" for name in names))
+    stages = list(next(iter(runs.values())))
+    totals = {name: (sum(runs[name][k].wall for k in RENDER_STAGES), sum(runs[name][k].cpu for k in RENDER_STAGES))
+              for name in names}
+    for stage in stages:
+        label = "sampling first call (JIT)" if stage == "first call" else stage
+        print(f"  {label:<26}" + "".join(f" {runs[n][stage].wall:>13.4f} {runs[n][stage].cpu:>8.4f}" for n in names))
+    print(f"  {'decode+texture+sampling':<26}" + "".join(f" {totals[n][0]:>13.4f} {totals[n][1]:>8.4f}" for n in names))
+    for name in names:
+        wall, cpu = totals[name]
+        verdict = "meets" if wall <= target_s else "misses"
+        line = (f"  {name}: {NUM_VIEWS / runs[name]['sampling'].wall:.1f} views/s sampling, "
+                f"{NUM_VIEWS / wall:.1f} views/s decode+texture+sampling")
+        if (camera.width, camera.height) == FULL_SIZE:
+            line += (f"; target {target_s:.3f} s/viewpoint: {verdict} it on wall ({wall / target_s:.2f}x), "
+                     f"CPU/threads {cpu / torch.get_num_threads():.4f} s")
+        print(line)
+    if "torch" in runs and len(names) > 1:
+        base = runs["torch"]["sampling"]
+        for name in names[1:]:
+            fast = runs[name]["sampling"]
+            print(f"  sampling speed-up {name} / torch: {base.wall / fast.wall:.1f}x wall, "
+                  f"{base.cpu / fast.cpu:.1f}x CPU")
     if (camera.width, camera.height) == FULL_SIZE:
-        verdict = "meets" if render <= target_s else "misses"
-        print(f"  target {target_s:.3f} s/viewpoint: {verdict} it (wall {render / target_s:.2f}x the target; "
-              f"MatterSim OSMesa 2 cores = {SIMULATOR_SWEEP_S} s)")
+        print(f"  (MatterSim OSMesa, 2 cores: {SIMULATOR_SWEEP_S} s per viewpoint)")
+
+
+COMPILE_PROBE = """
+import sys, time
+sys.path.insert(0, {root!r})
+import numpy as np
+from tagavlm_plugin.skybox_renderer import Camera, CubeTexture, SkyboxRenderer
+texture = CubeTexture.from_strip(np.zeros((8, 48, 3), dtype=np.uint8))
+renderer = SkyboxRenderer(Camera(width=8, height=6), backend="numba")
+start = time.perf_counter()
+renderer.render_discrete(texture, np.eye(3), [0])
+print(time.perf_counter() - start)
+"""
+"""A fresh process's first numba render (a tiny one: the time is the compile or the cache load)."""
+
+
+def compile_times() -> tuple[float, float]:
+    """(cold compile, load from numba's cache) seconds of the kernel, two fresh processes, one empty cache."""
+    root = str(Path(__file__).resolve().parents[1])
+    with tempfile.TemporaryDirectory(prefix="numba-cache-") as cache:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache)
+        times = [float(subprocess.run([sys.executable, "-c", COMPILE_PROBE.format(root=root)], env=env, check=True,
+                                      capture_output=True, text=True).stdout.split()[-1]) for _ in range(2)]
+    return times[0], times[1]
 
 
 def main() -> None:
@@ -142,6 +208,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2: the target's cores)")
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per stage (minimum reported)")
     parser.add_argument("--no-cuda", action="store_true", help="skip the CUDA run even when a GPU is present")
+    parser.add_argument("--no-compile-check", action="store_true",
+                        help="skip the two subprocesses that time the numba kernel's cold compile and cached load")
     args = parser.parse_args()
 
     torch.set_num_threads(args.threads)
@@ -152,10 +220,18 @@ def main() -> None:
     print(f"skybox renderer benchmark: {'--skybox ' + str(args.skybox) if args.skybox else 'synthetic strip'} "
           f"({len(data) / 1024:.0f} KiB JPEG), torch {torch.__version__}, {args.threads} CPU threads, "
           f"load average {os.getloadavg()[0]:.1f} (1 min), min of {repeats} runs")
-    report("cpu", run_device("cpu", data, camera, repeats), camera, SIMULATOR_SWEEP_S)
+    backends = ["torch"] + (["numba"] if numba_kernel() is not None else [])
+    runs = {backend: run_backend("cpu", backend, data, camera, repeats) for backend in backends}
+    report("cpu", runs, camera, SIMULATOR_SWEEP_S)
+    if numba_kernel() is None:
+        print("  numba: not installed (pip install 'tagavlm-plugin[render]'), torch only")
+    elif not args.quick and not args.no_compile_check:
+        cold, cached = compile_times()
+        print(f"  numba kernel, fresh process: {cold:.2f} s cold compile, {cached:.2f} s load from its cache "
+              f"(paid once per process; the cache makes it once per install)")
     if torch.cuda.is_available() and not args.no_cuda:
         name = torch.cuda.get_device_name(0)
-        report(f"cuda ({name})", run_device("cuda", data, camera, repeats), camera,
+        report(f"cuda ({name})", {"torch": run_backend("cuda", "torch", data, camera, repeats)}, camera,
                SIMULATOR_SWEEP_S / GPU_TARGET_SPEEDUP)
     else:
         print("\ncuda: not available (no GPU run)")
