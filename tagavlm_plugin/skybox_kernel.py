@@ -38,7 +38,7 @@ def _render_rgb(atlas: np.ndarray, rotations: np.ndarray, ray_x: np.ndarray, ray
     ``rotations`` ``(N, 3, 3)`` float32 maps eye ray ``(ray_x[col], ray_y[row], -1)`` to the cube
     sampling direction. The atlas has one replicated texel around every face, so the two bilinear taps
     of a coordinate in ``[0.5, S+0.5]`` (padded texel units) need no clamping: that is CLAMP_TO_EDGE.
-    Per output row, a first loop (branch-free, so LLVM vectorises it) computes each pixel's texel
+    Per output row, a first loop (selects, no branches: LLVM vectorises it) computes each pixel's texel
     offset and bilinear fractions; a second gathers the four texels and blends them.
     """
     n_views, height, width, _ = out.shape
