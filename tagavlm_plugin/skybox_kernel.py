@@ -52,6 +52,9 @@ def _render_rgb(atlas: np.ndarray, rotations: np.ndarray, ray_x: np.ndarray, ray
     one = np.float32(1.0)
     zero = np.float32(0.0)
     lines = out.reshape(n_views * height, width * CHANNELS)
+    texel_row = np.uint64(row_stride)
+    step = np.uint64(CHANNELS)
+    c1, c2 = np.uint64(1), np.uint64(2)  # channel offsets
     for job in numba.prange(n_views * height):
         view = job // height
         row = job - view * height
@@ -91,20 +94,24 @@ def _render_rgb(atlas: np.ndarray, rotations: np.ndarray, ray_x: np.ndarray, ray
             frac_v[col] = v - floor_v
             offsets[col] = face * face_stride + j0 * row_stride + i0 * CHANNELS
         line = lines[job]
+        # Unsigned indices: numba then skips its negative-index wraparound selects (~25 % of the kernel's time).
         for col in range(width):
             w = frac_u[col]
             n = frac_v[col]
             e = one - w
             so = one - n
             nw, ne, sw, se = so * e, so * w, n * e, n * w  # the weight products of torch's grid_sample
-            a = np.int64(offsets[col])
-            b = a + row_stride
-            k = col * CHANNELS
-            for ch in range(CHANNELS):
-                value = (np.float32(texels[a + ch]) * nw + np.float32(texels[a + CHANNELS + ch]) * ne
-                         + np.float32(texels[b + ch]) * sw + np.float32(texels[b + CHANNELS + ch]) * se)
-                line[k + ch] = np.uint8(np.rint(value))  # a convex blend of uint8 texels: no clamp needed
-
+            a = np.uint64(offsets[col])
+            b = a + texel_row
+            k = np.uint64(col) * step
+            a1, b1 = a + step, b + step  # the east taps
+            # Per channel: a convex blend of uint8 texels (no clamp needed), rounded half to even as torch does.
+            line[k] = np.uint8(np.rint(np.float32(texels[a]) * nw + np.float32(texels[a1]) * ne
+                                       + np.float32(texels[b]) * sw + np.float32(texels[b1]) * se))
+            line[k + c1] = np.uint8(np.rint(np.float32(texels[a + c1]) * nw + np.float32(texels[a1 + c1]) * ne
+                                            + np.float32(texels[b + c1]) * sw + np.float32(texels[b1 + c1]) * se))
+            line[k + c2] = np.uint8(np.rint(np.float32(texels[a + c2]) * nw + np.float32(texels[a1 + c2]) * ne
+                                            + np.float32(texels[b + c2]) * sw + np.float32(texels[b1 + c2]) * se))
 
 def render_rgb(atlas: np.ndarray, rotations: np.ndarray, ray_x: np.ndarray, ray_y: np.ndarray, out: np.ndarray,
                threads: int) -> None:
