@@ -45,7 +45,7 @@ the 36 views are one batched sampling call over a face atlas with one texel of e
 around every face, which is exactly CLAMP_TO_EDGE. Two backends compute it (``SkyboxRenderer(...,
 backend=)``): ``torch`` (elementwise passes and ``torch.nn.functional.grid_sample``; CPU or CUDA, any
 texture, the reference) and ``numba`` (:mod:`.skybox_kernel`, one fused CPU pass per pixel straight
-to uint8, ~3x less CPU time than torch at 640x480 on 2 cores; optional dependency, the ``render``
+to uint8, ~6x less CPU time than torch at 640x480 on 2 cores; optional dependency, the ``render``
 extra). ``auto`` takes numba on CPU when it is importable. Float textures (:meth:`SkyboxRenderer.sample`)
 always go through torch.
 """
