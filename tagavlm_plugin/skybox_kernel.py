@@ -26,8 +26,10 @@ CHANNELS = 3
 """The kernel renders 3-channel images (the strip's colour texels, interleaved)."""
 
 _LAUNCH_LOCK = threading.Lock()
-"""numba's default ``workqueue`` threading layer aborts the process when two threads launch parallel
-kernels at once; the renderer may be shared by threads (the image store), so launches are serialised."""
+"""numba's ``workqueue`` threading layer (its fallback where neither TBB nor OpenMP is available; here
+it picks ``omp``) aborts the process when two threads launch parallel kernels at once. The renderer is
+shared by threads (the image store under the training recipe's collate threads), so launches are
+serialised. GNU OpenMP is not fork-safe either: the project's process pools all use ``spawn``."""
 
 
 @numba.njit(parallel=True, cache=True, error_model="numpy", nogil=True)
