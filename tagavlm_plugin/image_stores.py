@@ -89,7 +89,7 @@ def _check_view_index(view_index: int) -> int:
     return int(view_index)
 
 
-def _open_rgb(path: Path) -> Image.Image:
+def open_rgb(path: Path) -> Image.Image:
     """Load an image file fully (so no file handle stays open) as RGB."""
     if not path.is_file():
         raise FileNotFoundError(f"image file not found: {path}")
@@ -247,7 +247,7 @@ class ViewFolderStore(_ViewOnlyStore):
         return self.root / scan / viewpoint / f"{_check_view_index(view_index)}.{self.ext}"
 
     def view(self, scan: str, viewpoint: str, view_index: int) -> Image.Image:
-        return _open_rgb(self.view_path(scan, viewpoint, view_index))
+        return open_rgb(self.view_path(scan, viewpoint, view_index))
 
 
 class SkyboxPanoramaStore(ImageStore):
@@ -274,7 +274,7 @@ class SkyboxPanoramaStore(ImageStore):
 
     def panorama(self, scan: str, viewpoint: str) -> Image.Image:
         path = self.panorama_path(scan, viewpoint)
-        strip = _open_rgb(path)
+        strip = open_rgb(path)
         if self.faces == "all":
             return strip
         face = strip.width // SKYBOX_FACES

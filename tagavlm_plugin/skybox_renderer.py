@@ -487,10 +487,12 @@ def sami_face_paths(root: str | os.PathLike, scan: str, viewpoint: str) -> list[
 
 
 def _read_rgb(path: Path) -> np.ndarray:
+    """A skybox file as RGB; missing or undecodable files raise errors naming them (``image_stores.open_rgb``)."""
     if not path.is_file():
         raise FileNotFoundError(f"skybox image not found: {path}")
-    with Image.open(path) as img:
-        return np.asarray(img.convert("RGB"))
+    from .image_stores import open_rgb  # image_stores imports this module lazily; no cycle at import time
+
+    return np.asarray(open_rgb(path))
 
 
 def load_skybox_strip(path: str | os.PathLike) -> np.ndarray:

@@ -220,6 +220,10 @@ def test_bad_inputs_are_refused_cleanly(small_data, tmp_path) -> None:
     expect_refusal(_render_views(skyboxes, data, out), names=[f"{items[2]['image_id']}_skybox_small.jpg"],
                    protect=[data, skyboxes])
     assert not out.exists() and not list(tmp_path.glob("out.h5*"))
+    corrupt = small_strip_path(skyboxes, SCAN, items[1]["image_id"])
+    corrupt.write_bytes(corrupt.read_bytes()[:200])  # a truncated JPEG: named, not a PIL traceback
+    expect_refusal(_render_views(skyboxes, data, tmp_path / "views", "--viewpoints", items[1]["image_id"]),
+                   names=[corrupt.name], protect=[data, skyboxes])
     out.write_bytes(b"finished")
     expect_refusal(_render_views(skyboxes, data, out, "--viewpoints", items[0]["image_id"]), names=["out.h5"],
                    protect=[out])
