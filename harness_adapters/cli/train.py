@@ -44,7 +44,10 @@ def add_build_sap_command(subparsers: argparse._SubParsersAction) -> argparse.Ar
 
 def run_build_sap_command(args: argparse.Namespace) -> int:
     from harness_adapters.builtin.sap_builder import (
-        SapBuildConfig, augmentation_source, build_sap, r2r_split_source,
+        SapBuildConfig,
+        augmentation_source,
+        build_sap,
+        r2r_split_source,
     )
 
     if len(args.aug) != len(args.aug_connectivity):

@@ -8,13 +8,19 @@ import os
 import numpy as np
 import pytest
 
-from tests.adapters.builtin_world import write_world
 from harness_adapters.builtin.candidates import (
-    CANDIDATE_KEYS, NAVIGABLE_HALF_ANGLE_RAD, make_candidates, navigable_locations, sweep_candidates,
-    view_elevation, view_heading, view_toward,
+    CANDIDATE_KEYS,
+    NAVIGABLE_HALF_ANGLE_RAD,
+    make_candidates,
+    navigable_locations,
+    sweep_candidates,
+    view_elevation,
+    view_heading,
+    view_toward,
 )
 from harness_adapters.builtin.connectivity import Connectivity
 from tagavlm_plugin.constants import NUM_VIEWS, VIEWS_PER_ROW
+from tests.adapters.builtin_world import write_world
 
 DEG = math.pi / 180.0
 HORIZON_VIEW_0 = 12  # heading 0, elevation 0

@@ -8,10 +8,10 @@ import pytest
 from harness_adapters.builtin.agents import available_agents, build_agent, register_agent
 from harness_adapters.builtin.baselines import RandomAgent, ShortestAgent, StopAgent
 from harness_adapters.builtin.candidates import CANDIDATE_KEYS
+from harness_adapters.builtin.connectivity import Connectivity
 from harness_adapters.builtin.env import R2RBatchEnv, Sim, snap_elevation
 from harness_adapters.builtin.evaluate import EvalConfig
 from harness_adapters.builtin.runner import ActionError, run_episodes, strip_privileged
-from harness_adapters.builtin.connectivity import Connectivity
 from tagavlm_plugin.agent_api import PRIVILEGED_KEYS, Action, NavAgent
 from tagavlm_plugin.config_utils import ConfigError
 from tests.adapters.builtin_world import write_world

@@ -6,7 +6,13 @@ import math
 import pytest
 
 from harness_adapters.builtin.metrics import (
-    DUET_KEYS, OFFICIAL_KEYS, aggregate, aggregate_official, cls_score, episode_metrics, ndtw,
+    DUET_KEYS,
+    OFFICIAL_KEYS,
+    aggregate,
+    aggregate_official,
+    cls_score,
+    episode_metrics,
+    ndtw,
     official_episode_metrics,
 )
 

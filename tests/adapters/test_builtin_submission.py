@@ -10,7 +10,11 @@ from harness_adapters.builtin.baselines import ShortestAgent
 from harness_adapters.builtin.env import R2RBatchEnv
 from harness_adapters.builtin.runner import run_episodes
 from harness_adapters.builtin.submission import (
-    SubmissionError, build_submission, validate_submission, validate_submission_file, write_submission,
+    SubmissionError,
+    build_submission,
+    validate_submission,
+    validate_submission_file,
+    write_submission,
 )
 from tests.adapters.builtin_world import write_world
 

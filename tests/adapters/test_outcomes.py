@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from harness_adapters.cli import main
 from harness_adapters.analysis.decisions import room_lookup
 from harness_adapters.analysis.outcomes import ROWS, episode_outcomes, markdown
+from harness_adapters.cli import main
 from harness_adapters.synthetic import WorldConfig, generate_world
 
 WORLD = WorldConfig(seed=5, seen_houses=2, unseen_houses=1, train_paths_per_house=4, val_paths_per_house=2)

@@ -6,8 +6,8 @@ import io
 import re
 
 import pytest
-from sap_test_helpers import one_thread, train_config_dict
 
+from sap_test_helpers import one_thread, train_config_dict
 from tagavlm_plugin.config_utils import from_dict
 from tagavlm_plugin.training.config import TrainConfig
 from tagavlm_plugin.training.recipe import SapRecipe
