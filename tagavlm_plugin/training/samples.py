@@ -22,9 +22,12 @@ import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import TYPE_CHECKING, Any, Iterator
 
 from ..errors import read_json_file
+
+if TYPE_CHECKING:  # numpy is imported where it is used, so importing this module stays cheap
+    import numpy as np
 
 SAP_FORMAT = "tagavlm-sap"
 """``manifest.json["format"]`` of a sample folder."""
