@@ -93,8 +93,8 @@ def test_config_file_flags_and_set_precedence(world, tmp_path):
                  "--set", "batch_size=2", "--output", str(out), "--no-progress"]) == 0
     run = json.loads((out / "run.json").read_text())
     assert (run["agent"], run["batch_size"], run["agent_options"], run["max_episodes"]) == ("random", 2, {"max_moves": 1}, 5)
-    lines = [json.loads(l) for l in (out / "results.jsonl").read_text().splitlines()]
-    assert len(lines) == 5 and all(len(l["trajectory"]) == 2 for l in lines)
+    lines = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
+    assert len(lines) == 5 and all(len(line["trajectory"]) == 2 for line in lines)
 
 
 @pytest.mark.parametrize("args, message", [
@@ -195,8 +195,8 @@ def test_kill_mid_run_then_resume(world, tmp_path):
     resumed = run_evaluation(EvalConfig(agent=SLOW_AGENT, split="val_tiny", data_dir=world, output=out,
                                         batch_size=6, agent_options={"delay_s": DELAY_S}, progress=False))
     assert resumed.newly_run == 60 - finished
-    lines = [json.loads(l) for l in results.read_text().splitlines()]
-    ids = [l["instr_id"] for l in lines]
+    lines = [json.loads(line) for line in results.read_text().splitlines()]
+    ids = [line["instr_id"] for line in lines]
     assert len(ids) == len(set(ids)) == 60
     reference = run_evaluation(EvalConfig(agent="shortest", split="val_tiny", data_dir=world,
                                           output=tmp_path / "reference", progress=False))
