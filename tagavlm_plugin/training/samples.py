@@ -104,7 +104,9 @@ class SapSample:
         if (sample.label_node_id == 0) != (sample.label_viewpoint is None):
             raise ValueError(f"{where}: label_node_id 0 (stop) must go with label_viewpoint null")
         if sample.label_viewpoint is not None and sample.node_order[sample.label_node_id - 1] != sample.label_viewpoint:
-            raise ValueError(f"{where}: label_node_id {sample.label_node_id} is not label_viewpoint {sample.label_viewpoint!r}")
+            raise ValueError(
+                f"{where}: label_node_id {sample.label_node_id} is not label_viewpoint {sample.label_viewpoint!r}"
+            )
         return sample
 
 
@@ -133,7 +135,7 @@ def read_manifest(folder: str | os.PathLike) -> dict[str, Any]:
     return manifest
 
 
-def line_spans(path: str | os.PathLike) -> tuple["np.ndarray", "np.ndarray"]:
+def line_spans(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     """``(offsets, lengths)`` int64 arrays of every complete line, for random access by
     ``os.pread`` (thread-safe, nothing held in memory but two integers per sample)."""
     import numpy as np
