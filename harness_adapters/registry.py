@@ -31,7 +31,9 @@ class AdapterInfo:
             return self.agent_factory
         module_name, _, attr = self.agent_factory.partition(":")
         if not attr:
-            raise ValueError(f"adapter {self.name}: agent_factory {self.agent_factory!r} must look like 'module:function'")
+            raise ValueError(
+                f"adapter {self.name}: agent_factory {self.agent_factory!r} must look like 'module:function'"
+            )
         return getattr(importlib.import_module(module_name), attr)
 
 

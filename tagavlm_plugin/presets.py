@@ -20,7 +20,9 @@ TINY_IMAGE_TOKEN_ID = TINY_VOCAB_SIZE - 1
 
 NUM_BYTE_TOKENS = 256
 """Byte-level vocabulary of the tiny tokenizer: any text encodes, one id per UTF-8 byte."""
-TINY_SPECIAL_TOKENS = {"<|endoftext|>": NUM_BYTE_TOKENS, "<|im_start|>": NUM_BYTE_TOKENS + 1, "<|im_end|>": NUM_BYTE_TOKENS + 2}
+TINY_SPECIAL_TOKENS = {
+    "<|endoftext|>": NUM_BYTE_TOKENS, "<|im_start|>": NUM_BYTE_TOKENS + 1, "<|im_end|>": NUM_BYTE_TOKENS + 2,
+}
 """Qwen2-style specials of the tiny tokenizer (pad = eos = ``<|endoftext|>``)."""
 
 TINY_VISION: dict[str, Any] = {
@@ -80,7 +82,8 @@ def tiny_tokenizer() -> PreTrainedTokenizerFast:
     specials = [*TINY_SPECIAL_TOKENS, "<image>"]
     ids = {**TINY_SPECIAL_TOKENS, "<image>": TINY_IMAGE_TOKEN_ID}
     # Fill the gap up to the image id so every special lands on its fixed id.
-    fillers = [f"<|unused_{index}|>" for index in range(NUM_BYTE_TOKENS + len(TINY_SPECIAL_TOKENS), TINY_IMAGE_TOKEN_ID)]
+    first_filler = NUM_BYTE_TOKENS + len(TINY_SPECIAL_TOKENS)
+    fillers = [f"<|unused_{index}|>" for index in range(first_filler, TINY_IMAGE_TOKEN_ID)]
     tokenizer.add_special_tokens({"additional_special_tokens": [*specials[:-1], *fillers, "<image>"]})
     tokenizer.pad_token = tokenizer.eos_token = "<|endoftext|>"
     for token, expected in ids.items():

@@ -21,7 +21,8 @@ QWEN2_NUM_BPE_RANKS = 151_643
 """Mergeable ranks of Qwen2's vocabulary; the special tokens start right after them."""
 
 QWEN2_PRETOKENIZE_PATTERN = (
-    r"""(?i:'s|'t|'re|'ve|'m|'ll|'d)|[^\r\n\p{L}\p{N}]?\p{L}+|\p{N}| ?[^\s\p{L}\p{N}]+[\r\n]*|\s*[\r\n]+|\s+(?!\S)|\s+"""
+    r"""(?i:'s|'t|'re|'ve|'m|'ll|'d)|[^\r\n\p{L}\p{N}]?\p{L}+|\p{N}| ?[^\s\p{L}\p{N}]+[\r\n]*"""
+    r"""|\s*[\r\n]+|\s+(?!\S)|\s+"""
 )
 """Qwen2's pre-tokenizer split: single digits (unlike GPT-4's ``\\p{N}{1,3}``)."""
 
@@ -146,7 +147,9 @@ def train_tiny_tokenizer(
     alphabet = pre_tokenizers.ByteLevel.alphabet()
     minimum = len(specials) + len(alphabet)
     if isinstance(vocab_size, bool) or not isinstance(vocab_size, int) or vocab_size < minimum:
-        raise ValueError(f"train_tiny_tokenizer: vocab_size must be an int >= {minimum} (specials + 256 bytes), got {vocab_size!r}")
+        raise ValueError(
+            f"train_tiny_tokenizer: vocab_size must be an int >= {minimum} (specials + 256 bytes), got {vocab_size!r}"
+        )
     backend = Tokenizer(models.BPE(fuse_unk=False))
     backend.normalizer = normalizers.NFC()
     backend.pre_tokenizer = pre_tokenizers.Sequence(
@@ -174,5 +177,7 @@ def image_token_id(tokenizer, placeholder: str = IMAGE_PLACEHOLDER) -> int:
     """Id of the image placeholder; ValueError when the tokenizer lacks it as a single special token."""
     ids = tokenizer.encode(placeholder, add_special_tokens=False)
     if len(ids) != 1 or placeholder not in tokenizer.all_special_tokens:
-        raise ValueError(f"tokenizer has no special token {placeholder!r} (got ids {ids}); add it as an extra special token")
+        raise ValueError(
+            f"tokenizer has no special token {placeholder!r} (got ids {ids}); add it as an extra special token"
+        )
     return ids[0]

@@ -208,4 +208,7 @@ def probe_checkpoint(checkpoint: str | Path, data_dir: str | Path, split: str, i
             store.close()
 
 
-__all__ = ["DEFAULT_MODES", "KINDS", "MODES", "DecisionCounts", "check_modes", "DecisionReport", "probe_checkpoint", "probe_decisions", "room_lookup"]
+__all__ = [
+    "DEFAULT_MODES", "KINDS", "MODES", "DecisionCounts", "check_modes", "DecisionReport", "probe_checkpoint",
+    "probe_decisions", "room_lookup",
+]

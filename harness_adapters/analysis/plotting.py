@@ -130,7 +130,8 @@ def nested_path(trajectory: Sequence[Any]) -> list[list[str]]:
     first = trajectory[0]
     if isinstance(first, str):
         return [[vp] for vp in trajectory]
-    if isinstance(first, (list, tuple)) and len(first) == 3 and isinstance(first[0], str) and not isinstance(first[1], str):
+    if (isinstance(first, (list, tuple)) and len(first) == 3
+            and isinstance(first[0], str) and not isinstance(first[1], str)):
         # leaderboard triples [vp, heading, elevation]; consecutive repeats are turns in place
         out: list[list[str]] = []
         for step in trajectory:
@@ -172,7 +173,9 @@ def _floor_nodes(episode: EpisodeMap) -> list[str]:
     return [vp for vp, pos in episode.positions.items() if low <= pos[2] <= high or vp in own]
 
 
-def _shifted(a: tuple[float, float], b: tuple[float, float], offset: float) -> tuple[tuple[float, float], tuple[float, float]]:
+def _shifted(
+    a: tuple[float, float], b: tuple[float, float], offset: float
+) -> tuple[tuple[float, float], tuple[float, float]]:
     """Segment a-b moved ``offset`` metres to its right (seen from a towards b)."""
     dx, dy = b[0] - a[0], b[1] - a[1]
     norm = math.hypot(dx, dy) or 1.0

@@ -143,7 +143,9 @@ class R2RBatchEnv:
         self.name = split
         self.batch_size = batch_size
         self.connectivity = connectivity or Connectivity(self.data_dir)
-        self.data: list[dict] = episodes if episodes is not None else load_episodes(self.data_dir, split, self.connectivity)
+        self.data: list[dict] = (
+            episodes if episodes is not None else load_episodes(self.data_dir, split, self.connectivity)
+        )
         self.by_instr_id = {item["instr_id"]: item for item in self.data}
         self.gt_trajs = {item["instr_id"]: (item["scan"], item["path"]) for item in self.data
                          if "distance" in item or len(item["path"]) > 1}

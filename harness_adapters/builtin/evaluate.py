@@ -122,7 +122,9 @@ class EvalConfig:
             data_dir = Path(env)
         for sub in ("r2r", "connectivity"):
             if not (data_dir / sub).is_dir():
-                raise ConfigError(f"data_dir: {data_dir / sub} not found (expected a folder with r2r/ and connectivity/)")
+                raise ConfigError(
+                    f"data_dir: {data_dir / sub} not found (expected a folder with r2r/ and connectivity/)"
+                )
         return data_dir
 
     def resolved_output(self) -> Path:

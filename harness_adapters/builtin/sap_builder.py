@@ -214,7 +214,8 @@ def replay_episode(episode: dict, graph, source_name: str, decimals: int = DISTA
             if topo.is_visited(vp):
                 images.append({"kind": "panorama", "viewpoint": vp})
             else:
-                images.append({"kind": "views", "viewpoint": vp, "views": [[src, idx] for src, idx in topo.candidate_views(vp)]})
+                views = [[src, idx] for src, idx in topo.candidate_views(vp)]
+                images.append({"kind": "views", "viewpoint": vp, "views": views})
         distances = topo.distance_matrix(order)  # (N, N) metres
         if step + 1 < len(path):
             label_vp: str | None = path[step + 1]

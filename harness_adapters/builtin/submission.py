@@ -62,7 +62,9 @@ def validate_submission(data: object, episodes: Sequence[dict], connectivity: Co
     for n, entry in enumerate(data):
         where = f"entry {n}"
         if not isinstance(entry, dict):
-            raise SubmissionError(f"{where}: expected an object with instr_id and trajectory, got {type(entry).__name__}")
+            raise SubmissionError(
+                f"{where}: expected an object with instr_id and trajectory, got {type(entry).__name__}"
+            )
         for key in ("instr_id", "trajectory"):
             if key not in entry:
                 raise SubmissionError(f"{where}: missing {key!r}")
@@ -89,7 +91,9 @@ def validate_submission(data: object, episodes: Sequence[dict], connectivity: Co
             if not isinstance(vp, str) or vp not in graph:
                 raise SubmissionError(f"{at}: {vp!r} is not an included viewpoint of scan {item['scan']}")
             if not _is_number(heading) or not _is_number(elevation):
-                raise SubmissionError(f"{at}: heading and elevation must be finite numbers, got {heading!r}, {elevation!r}")
+                raise SubmissionError(
+                    f"{at}: heading and elevation must be finite numbers, got {heading!r}, {elevation!r}"
+                )
             if k == 0 and vp != item["path"][0]:
                 raise SubmissionError(f"{at}: trajectory must start at the start viewpoint {item['path'][0]}, got {vp}")
             if prev is not None and vp != prev and not graph.is_edge(prev, vp):
@@ -98,7 +102,10 @@ def validate_submission(data: object, episodes: Sequence[dict], connectivity: Co
     if require_all:
         for item in episodes:
             if item["instr_id"] not in seen:
-                raise SubmissionError(f"instr_id {item['instr_id']} is missing ({len(by_id) - len(seen)} of {len(by_id)} episodes missing)")
+                raise SubmissionError(
+                    f"instr_id {item['instr_id']} is missing "
+                    f"({len(by_id) - len(seen)} of {len(by_id)} episodes missing)"
+                )
 
 
 def validate_submission_file(path: str | Path, episodes: Sequence[dict], connectivity: Connectivity,

@@ -154,7 +154,8 @@ def add_decisions_command(subparsers: argparse._SubParsersAction) -> argparse.Ar
     parser.add_argument("--image-store-path", type=Path, default=None, help="image store path")
     parser.add_argument("--views-path", type=Path, default=None, help="discrete views of a skybox store")
     parser.add_argument("--config", type=Path, default=None,
-                        help="demo YAML whose prompt section the checkpoint was trained with (default: the demo preset)")
+                        help="demo YAML whose prompt section the checkpoint was trained with "
+                             "(default: the demo preset)")
     parser.add_argument("--set", action="append", default=[], dest="overrides", metavar="KEY=VALUE",
                         help="override a field of that config, e.g. --set prompt.layout=images_first")
     parser.add_argument("--output", type=Path, default=None, help="also write the report as JSON here")

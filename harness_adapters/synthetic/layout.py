@@ -375,8 +375,9 @@ def generate_house(rng: np.random.Generator, scan: str, *, n_rooms: int, grid: t
         grid_points = _room_viewpoints(rng, room)
         by_cell = {}
         for gi, gj, x, y in grid_points:
-            by_cell[(gi, gj)] = len(viewpoints)
-            viewpoints.append(Viewpoint(len(viewpoints), viewpoint_id(scan, len(viewpoints), id_salt), room.index, x, y))
+            index = len(viewpoints)
+            by_cell[(gi, gj)] = index
+            viewpoints.append(Viewpoint(index, viewpoint_id(scan, index, id_salt), room.index, x, y))
         for (gi, gj), a in by_cell.items():
             for di, dj in ((1, 0), (0, 1), (1, 1), (1, -1)) if diagonal_edges else ((1, 0), (0, 1)):
                 b = by_cell.get((gi + di, gj + dj))
@@ -403,7 +404,9 @@ def generate_house(rng: np.random.Generator, scan: str, *, n_rooms: int, grid: t
             y = round(float(rng.uniform(room.y0 + VIEWPOINT_WALL_MARGIN_M, room.y1 - VIEWPOINT_WALL_MARGIN_M)), 4)
             if all(math.hypot(x - px, y - py) > EXCLUDED_SPACING_M for px, py in points):
                 index = len(viewpoints)
-                viewpoints.append(Viewpoint(index, viewpoint_id(scan, index, id_salt), room.index, x, y, included=False))
+                viewpoints.append(
+                    Viewpoint(index, viewpoint_id(scan, index, id_salt), room.index, x, y, included=False)
+                )
                 for vp in viewpoints[:-1]:
                     if vp.room == room.index and vp.included:
                         edges.add((vp.index, index))

@@ -289,7 +289,9 @@ def render_skybox(scene: _Scene, vp: Viewpoint, cfg: RenderConfig) -> np.ndarray
     u = np.arange(S) + 0.5 - S / 2  # (S,) right of the optical axis
     v = S / 2 - (np.arange(S) + 0.5)  # (S,) above it
     # side faces: a level pinhole, for which one heading per column and one pitch per pixel is exact
-    sides_heading = (np.arange(SKYBOX_SIDES)[:, None] * SKYBOX_SIDE_STEP_RAD + np.arctan2(u, focal)[None, :]).reshape(-1)
+    sides_heading = (
+        np.arange(SKYBOX_SIDES)[:, None] * SKYBOX_SIDE_STEP_RAD + np.arctan2(u, focal)[None, :]
+    ).reshape(-1)
     sides_tan = np.tile(v[None, :] / np.hypot(u, focal)[:, None], (SKYBOX_SIDES, 1))  # (4·S, S)
     sides = cast(scene, (vp.x, vp.y), sides_heading, sides_tan)  # (4·S, S, 3)
     sides = sides.reshape(SKYBOX_SIDES, S, S, 3).transpose(2, 0, 1, 3).reshape(S, SKYBOX_SIDES * S, 3)  # (y, x, rgb)

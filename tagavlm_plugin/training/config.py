@@ -58,7 +58,9 @@ class ModelSection:
             raise ConfigError("model.checkpoint_overrides: only allowed together with model.init_from")
         unknown = [p for p in self.trainable if p not in TRAINABLE_PARTS]
         if unknown:
-            raise ConfigError(f"model.trainable: unknown part {unknown[0]!r} (choose from {', '.join(TRAINABLE_PARTS)})")
+            raise ConfigError(
+                f"model.trainable: unknown part {unknown[0]!r} (choose from {', '.join(TRAINABLE_PARTS)})"
+            )
         if not self.trainable:
             raise ConfigError("model.trainable: must name at least one part")
         if len(set(self.trainable)) != len(self.trainable):
@@ -279,6 +281,7 @@ class TrainConfig:
             raise ConfigError(
                 f"batch.gradient_accumulation_steps: per_device_batch_size {b.per_device_batch_size} x "
                 f"gradient_accumulation_steps {b.gradient_accumulation_steps} x world size {world_size} = "
-                f"{per_step * b.gradient_accumulation_steps}, but batch.effective_batch_size is {b.effective_batch_size}"
+                f"{per_step * b.gradient_accumulation_steps}, "
+                f"but batch.effective_batch_size is {b.effective_batch_size}"
             )
         return b.gradient_accumulation_steps

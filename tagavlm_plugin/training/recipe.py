@@ -263,7 +263,9 @@ class SapRecipe:
         m = self.config.model
         path = m.tokenizer or m.init_from
         if path is None:
-            raise ConfigError("model.tokenizer: required with model.preset (a folder written by tokenizer.save_pretrained)")
+            raise ConfigError(
+                "model.tokenizer: required with model.preset (a folder written by tokenizer.save_pretrained)"
+            )
         if not Path(path).is_dir():
             raise ConfigError(f"model.tokenizer: folder not found: {path}")
         return AutoTokenizer.from_pretrained(str(path))
