@@ -22,7 +22,9 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 BENCHMARKS = sorted((REPO_ROOT / "benchmarks").glob("*.py"))
 QUICK_TIMEOUT_S = 900
 """Generous: a shared 2-core CI machine runs the gpu_check smoke (four processes) in minutes."""
-KNOWN_BENCHMARKS = {"agent_step.py", "demo_training.py", "gpu_check.py", "harness.py", "rendering.py", "star_attention.py"}
+KNOWN_BENCHMARKS = {
+    "agent_step.py", "demo_training.py", "gpu_check.py", "harness.py", "rendering.py", "star_attention.py",
+}
 GPU_CHECK_SECTIONS = {"attention", "agent", "train", "fsdp"}
 README_05B_DDP_GB = (9.6, 0.37, 0.25)
 """README memory table, 0.5B DDP row: weights + gradients + optimizer, saved layer inputs, MLP recompute (GB)."""

@@ -49,7 +49,9 @@ def _connectivity(positions: dict[str, tuple], edges: list[tuple[str, str]], exc
 
 
 def grid_positions() -> dict[str, tuple]:
-    pos = {f"g{r}{c}": (c * GRID_SPACING_M, r * GRID_SPACING_M, 0.0) for r in range(GRID_SIZE) for c in range(GRID_SIZE)}
+    pos = {
+        f"g{r}{c}": (c * GRID_SPACING_M, r * GRID_SPACING_M, 0.0) for r in range(GRID_SIZE) for c in range(GRID_SIZE)
+    }
     pos["gX"] = (-GRID_SPACING_M, 0.0, 0.0)
     return pos
 

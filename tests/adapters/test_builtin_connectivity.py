@@ -122,13 +122,15 @@ def test_episodes_file_errors_name_the_file_and_entry(world, tmp_path):
     bad[4]["path"][-1] = "ghost_vp"
     aug.write_text(json.dumps(bad))
     eps = load_episodes_file(aug)  # structure is fine; the graphs are checked only with connectivity
-    with pytest.raises(ValueError, match=rf"{re.escape(str(aug))}: path_id 4: viewpoint 'ghost_vp' is not an included viewpoint"):
+    with pytest.raises(ValueError,
+                       match=rf"{re.escape(str(aug))}: path_id 4: viewpoint 'ghost_vp' is not an included viewpoint"):
         load_episodes_file(aug, Connectivity(world))
     with pytest.raises(ValueError, match=rf"{re.escape(str(aug))}: path_id 4: viewpoint 'ghost_vp'"):
         check_episodes(eps, Connectivity(world), aug)
     bad[2]["heading"] = "north"
     aug.write_text(json.dumps(bad))
-    with pytest.raises(ValueError, match=rf"{re.escape(str(aug))}: path_id 2: 'heading' must be a finite number, got 'north'"):
+    with pytest.raises(ValueError,
+                       match=rf"{re.escape(str(aug))}: path_id 2: 'heading' must be a finite number, got 'north'"):
         load_episodes_file(aug)
     aug.write_text(json.dumps(items[:1] + [{"scan": "grid"}]))
     with pytest.raises(ValueError, match=rf"{re.escape(str(aug))}: item #1 has no 'path_id'"):

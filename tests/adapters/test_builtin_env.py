@@ -54,7 +54,8 @@ def test_sim_is_mattersim_like(world):
         sim.getState()
     sim.newEpisode(["star"], ["O"], [91 * DEG], [-20 * DEG])
     state = sim.getState()[0]
-    assert state.viewIndex == 3 and state.heading == pytest.approx(90 * DEG) and state.elevation == pytest.approx(-30 * DEG)
+    assert state.viewIndex == 3
+    assert state.heading == pytest.approx(90 * DEG) and state.elevation == pytest.approx(-30 * DEG)
     assert state.navigableLocations[1].viewpointId == "B"
     sim.makeAction([0], [1], [1])  # turn right, look up
     assert sim.getState()[0].viewIndex == 16
@@ -111,7 +112,8 @@ def test_indices_for_stopped_episodes(world):
         def act_batch(self, observations, indices=None):
             self.calls.append(indices)
             if indices is None:
-                return [Action.stop_here()] + [Action.move([o["candidate"][0]["viewpointId"]]) for o in observations[1:]]
+                moves = [Action.move([o["candidate"][0]["viewpointId"]]) for o in observations[1:]]
+                return [Action.stop_here()] + moves
             return [Action.stop_here() for _ in observations]
 
     env = R2RBatchEnv(world, "val_tiny", batch_size=3)

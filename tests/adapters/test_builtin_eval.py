@@ -53,7 +53,8 @@ def world(tmp_path):
 
 
 def _eval(world, out, *extra):
-    return main(["eval", "--split", "val_tiny", "--data-dir", str(world), "--output", str(out), "--no-progress", *extra])
+    return main(["eval", "--split", "val_tiny", "--data-dir", str(world), "--output", str(out), "--no-progress",
+                 *extra])
 
 
 def test_cli_writes_output_folder(world, tmp_path, capsys):
@@ -92,7 +93,8 @@ def test_config_file_flags_and_set_precedence(world, tmp_path):
     assert main(["eval", "--config", str(cfg_file), "--agent", "random", "--set", "agent_options.max_moves=1",
                  "--set", "batch_size=2", "--output", str(out), "--no-progress"]) == 0
     run = json.loads((out / "run.json").read_text())
-    assert (run["agent"], run["batch_size"], run["agent_options"], run["max_episodes"]) == ("random", 2, {"max_moves": 1}, 5)
+    assert (run["agent"], run["batch_size"], run["agent_options"], run["max_episodes"]) == (
+        "random", 2, {"max_moves": 1}, 5)
     lines = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
     assert len(lines) == 5 and all(len(line["trajectory"]) == 2 for line in lines)
 

@@ -136,7 +136,8 @@ def test_paths_are_unique_shortest_walks_and_splits_are_right(world):
     for split, scans in (("train", seen), ("val_seen", seen), ("val_unseen", unseen)):
         items = _annotations(world.root, split)
         assert {i["scan"] for i in items} == scans
-        assert len(items) == len(scans) * (SMALL.train_paths_per_house if split == "train" else SMALL.val_paths_per_house)
+        per_house = SMALL.train_paths_per_house if split == "train" else SMALL.val_paths_per_house
+        assert len(items) == len(scans) * per_house
         for item in items:
             graph = conn.graph(item["scan"])
             path = item["path"]
@@ -179,7 +180,8 @@ def test_world_is_deterministic_for_a_seed(world, tmp_path):
     env = {**os.environ, "PYTHONHASHSEED": "12345"}
     subprocess.run([sys.executable, "-c", script, str(tmp_path / "fresh")], check=True, env=env,
                    cwd=Path(__file__).resolve().parents[2])
-    assert _tree_hash(world.root, ("connectivity/*", "r2r/*")) == _tree_hash(tmp_path / "fresh", ("connectivity/*", "r2r/*"))
+    patterns = ("connectivity/*", "r2r/*")
+    assert _tree_hash(world.root, patterns) == _tree_hash(tmp_path / "fresh", patterns)
     other = generate_world(tmp_path / "other", WorldConfig(**{**SMALL.__dict__, "seed": 8}), images=False)
     assert _tree_hash(world.root, ("r2r/*",)) != _tree_hash(other.root, ("r2r/*",))
 

@@ -38,7 +38,8 @@ WALK = ["vpA", "vpB", "vpC", "vpA", "vpD"]
 
 
 def observe(topo: TopoMap, viewpoint: str) -> None:
-    topo.update(viewpoint, POSITIONS[viewpoint], [CandidateObs(vp, POSITIONS[vp], ix) for vp, ix in NEIGHBOURS[viewpoint]])
+    candidates = [CandidateObs(vp, POSITIONS[vp], ix) for vp, ix in NEIGHBOURS[viewpoint]]
+    topo.update(viewpoint, POSITIONS[viewpoint], candidates)
 
 
 def recorded_maps() -> list[TopoMap]:

@@ -33,7 +33,8 @@ def test_two_gloo_ranks_match_each_other_and_a_single_process(tmp_path, sap_dir,
     ddp_cfg = train_config_dict(tmp_path / "ddp", sap_dir, views_dir, tokenizer_dir, **common,
                                 batch={"effective_batch_size": EFFECTIVE_BATCH, "per_device_batch_size": 1},
                                 distributed={"strategy": "ddp", "mixed_precision": "no"})
-    single_out = _run([PYTHON, str(WORKER), str(write_config(tmp_path / "single.yaml", single_cfg)), str(tmp_path / "w1")])
+    single_yaml = write_config(tmp_path / "single.yaml", single_cfg)
+    single_out = _run([PYTHON, str(WORKER), str(single_yaml), str(tmp_path / "w1")])
     ddp_out = _run([PYTHON, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", str(WORKER),
                     str(write_config(tmp_path / "ddp.yaml", ddp_cfg)), str(tmp_path / "w2")])
     assert "rank 0/1: accumulation 4" in single_out

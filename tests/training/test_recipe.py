@@ -61,7 +61,8 @@ def test_batch_arithmetic_and_bad_values_name_the_field():
     with pytest.raises(ConfigError, match=r"batch.effective_batch_size: 16 is not divisible .* world size \(3\)"):
         cfg.resolve_accumulation(3)
     fixed = from_dict(TrainConfig, _minimal(batch={"per_device_batch_size": 2, "gradient_accumulation_steps": 4}))
-    with pytest.raises(ConfigError, match=r"batch.gradient_accumulation_steps: .* world size 4 = 32, but batch.effective_batch_size is 16"):
+    with pytest.raises(ConfigError, match=r"batch.gradient_accumulation_steps: .* world size 4 = 32, "
+                                          r"but batch.effective_batch_size is 16"):
         fixed.resolve_accumulation(4)
     assert fixed.resolve_accumulation(2) == 4
     cases = [
@@ -201,7 +202,8 @@ def test_checkpoint_overrides_turn_star_off_for_the_ablation(tmp_path, sap_dir, 
             recipe.train()
         finally:
             recipe.cleanup()
-    assert not TagaVLMForConditionalGeneration.from_pretrained(str(tmp_path / "run" / FINAL_DIRNAME)).config.star_enabled
+    final = TagaVLMForConditionalGeneration.from_pretrained(str(tmp_path / "run" / FINAL_DIRNAME))
+    assert not final.config.star_enabled
     bad = train_config_dict(tmp_path / "bad", sap_dir, views_dir, tokenizer_dir,
                             model={"init_from": str(base), "preset": None, "preset_overrides": {},
                                    "tokenizer": None, "checkpoint_overrides": {"stars": 1}})

@@ -174,7 +174,8 @@ def test_bad_augmentation_entry_names_the_augmentation_file(tmp_path, data_dir):
     aug = tmp_path / "bad_vp.json"
     aug.write_text(json.dumps(items))
     source = augmentation_source(aug, data_dir, "bad_vp")
-    with pytest.raises(ValueError, match=rf"^{re.escape(str(aug))}: path_id {items[1]['path_id']}: viewpoint 'not_a_viewpoint'"):
+    with pytest.raises(ValueError,
+                       match=rf"^{re.escape(str(aug))}: path_id {items[1]['path_id']}: viewpoint 'not_a_viewpoint'"):
         build_sap(SapBuildConfig(sources=(source,)), tmp_path / "out")
     assert not (tmp_path / "out" / MANIFEST_FILENAME).exists()  # refused before anything is written
 
