@@ -8,10 +8,10 @@ import pytest
 from harness_adapters.builtin.agents import available_agents, build_agent, register_agent
 from harness_adapters.builtin.baselines import RandomAgent, ShortestAgent, StopAgent
 from harness_adapters.builtin.candidates import CANDIDATE_KEYS
+from harness_adapters.builtin.connectivity import Connectivity
 from harness_adapters.builtin.env import R2RBatchEnv, Sim, snap_elevation
 from harness_adapters.builtin.evaluate import EvalConfig
 from harness_adapters.builtin.runner import ActionError, run_episodes, strip_privileged
-from harness_adapters.builtin.connectivity import Connectivity
 from tagavlm_plugin.agent_api import PRIVILEGED_KEYS, Action, NavAgent
 from tagavlm_plugin.config_utils import ConfigError
 from tests.adapters.builtin_world import write_world
@@ -54,7 +54,8 @@ def test_sim_is_mattersim_like(world):
         sim.getState()
     sim.newEpisode(["star"], ["O"], [91 * DEG], [-20 * DEG])
     state = sim.getState()[0]
-    assert state.viewIndex == 3 and state.heading == pytest.approx(90 * DEG) and state.elevation == pytest.approx(-30 * DEG)
+    assert state.viewIndex == 3
+    assert state.heading == pytest.approx(90 * DEG) and state.elevation == pytest.approx(-30 * DEG)
     assert state.navigableLocations[1].viewpointId == "B"
     sim.makeAction([0], [1], [1])  # turn right, look up
     assert sim.getState()[0].viewIndex == 16
@@ -111,7 +112,8 @@ def test_indices_for_stopped_episodes(world):
         def act_batch(self, observations, indices=None):
             self.calls.append(indices)
             if indices is None:
-                return [Action.stop_here()] + [Action.move([o["candidate"][0]["viewpointId"]]) for o in observations[1:]]
+                moves = [Action.move([o["candidate"][0]["viewpointId"]]) for o in observations[1:]]
+                return [Action.stop_here()] + moves
             return [Action.stop_here() for _ in observations]
 
     env = R2RBatchEnv(world, "val_tiny", batch_size=3)

@@ -10,7 +10,11 @@ from harness_adapters.builtin.baselines import ShortestAgent
 from harness_adapters.builtin.env import R2RBatchEnv
 from harness_adapters.builtin.runner import run_episodes
 from harness_adapters.builtin.submission import (
-    SubmissionError, build_submission, validate_submission, validate_submission_file, write_submission,
+    SubmissionError,
+    build_submission,
+    validate_submission,
+    validate_submission_file,
+    write_submission,
 )
 from tests.adapters.builtin_world import write_world
 
@@ -46,9 +50,12 @@ CASES = [
     (lambda s: s[3].__setitem__("instr_id", "999_0"), r"entry 3 \(instr_id 999_0\): unknown instr_id"),
     (lambda s: s[4].__setitem__("instr_id", s[1]["instr_id"]), r"entry 4 \(instr_id 0_1\): duplicate instr_id"),
     (lambda s: s[5].__setitem__("trajectory", []), r"entry 5 \(instr_id 1_2\): trajectory must be a non-empty list"),
-    (lambda s: s[0]["trajectory"].__setitem__(1, ["x", 0.0]), r"entry 0 \(instr_id 0_0\), trajectory\[1\]: expected \[viewpoint"),
-    (lambda s: s[0]["trajectory"][1].__setitem__(0, "ghost"), r"trajectory\[1\]: 'ghost' is not an included viewpoint of scan grid"),
-    (lambda s: s[0]["trajectory"][1].__setitem__(1, float("nan")), r"trajectory\[1\]: heading and elevation must be finite"),
+    (lambda s: s[0]["trajectory"].__setitem__(1, ["x", 0.0]),
+     r"entry 0 \(instr_id 0_0\), trajectory\[1\]: expected \[viewpoint"),
+    (lambda s: s[0]["trajectory"][1].__setitem__(0, "ghost"),
+     r"trajectory\[1\]: 'ghost' is not an included viewpoint of scan grid"),
+    (lambda s: s[0]["trajectory"][1].__setitem__(1, float("nan")),
+     r"trajectory\[1\]: heading and elevation must be finite"),
     (lambda s: s[0]["trajectory"][1].__setitem__(2, True), r"trajectory\[1\]: heading and elevation must be finite"),
     (lambda s: s[0]["trajectory"].pop(0), r"entry 0 \(instr_id 0_0\), trajectory\[0\]: trajectory must start at"),
     (lambda s: s[0]["trajectory"].pop(1), r"trajectory\[1\]: move .* is not an edge"),
