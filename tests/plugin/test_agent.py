@@ -350,8 +350,8 @@ def test_registered_tagavlm_runs_whole_episodes_on_the_synthetic_world(synthetic
     """Checkpoint on disk -> eval config -> ``build_agent('tagavlm')`` -> built-in runner, batch 1 == batch 4."""
     from harness_adapters.builtin.agents import build_agent
     from harness_adapters.builtin.env import R2RBatchEnv
-    from harness_adapters.builtin.evaluate import EvalConfig
     from harness_adapters.builtin.episodes import load_episodes
+    from harness_adapters.builtin.evaluate import EvalConfig
 
     root = synthetic_world.root
     options = {"checkpoint": str(checkpoint), "image_store": to_dict(synthetic_world.image_store_config())}

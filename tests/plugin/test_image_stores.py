@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from tagavlm_plugin.constants import HORIZON_ROW, NUM_VIEWS, VIEWS_PER_ROW
 from tagavlm_plugin.config_utils import ConfigError, from_dict
+from tagavlm_plugin.constants import HORIZON_ROW, NUM_VIEWS, VIEWS_PER_ROW
 from tagavlm_plugin.image_stores import (
     SKYBOX_FACES,
     SKYBOX_SUBDIR,

@@ -19,8 +19,8 @@ import pytest
 from tagavlm_plugin.config_utils import ConfigError, from_dict
 from tagavlm_plugin.prompt import (
     ANSWER_END,
-    IMAGE_PLACEHOLDER,
     IM_START,
+    IMAGE_PLACEHOLDER,
     STOP_ANSWER,
     NavPrompt,
     PromptConfig,
