@@ -21,6 +21,7 @@ SUBCOMMANDS = (
     "harness_adapters.cli.demo:add_plot_command",  # plot
     "harness_adapters.cli.demo:add_decisions_command",  # decisions
     "harness_adapters.cli.demo:add_outcomes_command",  # outcomes
+    "harness_adapters.cli.compare:add_compare_command",  # compare
     "harness_adapters.cli.train:add_build_sap_command",  # build-sap
     "harness_adapters.cli.train:add_train_command",  # train
 )

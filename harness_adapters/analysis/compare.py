@@ -1,0 +1,550 @@
+"""``tagavlm compare``: several agents' results side by side, with paired statistics.
+
+Inputs may be any mix of
+
+- our run folders or their ``results.jsonl`` (the episode metrics are read as stored; the split
+  comes from the folder's ``run.json``);
+- DUET's predictions (``submit_{split}.json`` / ``detail_{split}.json`` written by ``main_nav.py``,
+  with or without ``--detailed_output``): a list of ``{instr_id, trajectory: [[start], [vps], ...]}``;
+- MapGPT's saved predictions (``--save_pred``: a folder of ``case_InstrID_{instr_id}.json`` files,
+  each ``{instr_id, trajectory, a_t, scan, gt_traj, evaluation}``, or one such file);
+- R2R leaderboard submissions (a list of ``{instr_id, trajectory: [[vp, heading, elevation], ...]}``),
+  validated like the leaderboard does.
+
+Everything but our runs is scored against the split's ground truth with
+:func:`harness_adapters.builtin.metrics.episode_metrics` (DUET's formulas), so every row of a table
+comes from the same code. One table per split: TL, NE, OSR, SR, SPL, nDTW, SDTW, CLS, episodes.
+
+Against a reference agent, on the same episodes, each agent gets the SR and SPL differences with a
+paired bootstrap 95% interval that resamples *paths*: a path's three instructions share a start,
+goal and house, so their outcomes are correlated and resampling instructions would give intervals
+that are too narrow. McNemar's test on SR is added (exact binomial when fewer than
+:data:`MCNEMAR_EXACT_BELOW` episodes are discordant, else chi-square with continuity correction);
+it treats episodes as independent, so the bootstrap interval is the figure to trust. Agents whose
+episode sets differ from the reference's are refused (the message counts and names the missing
+episodes) unless ``intersect`` is set, which restricts the split's table to the shared episodes.
+"""
+from __future__ import annotations
+
+import json
+import math
+import re
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tagavlm_plugin.config_utils import ConfigError
+
+from harness_adapters.builtin.metrics import PERCENT, aggregate, episode_metrics
+
+RESULTS_FILE = "results.jsonl"
+RUN_FILE = "run.json"
+MAPGPT_CASE_PREFIX = "case_InstrID_"
+"""MapGPT's ``BaseAgent.test`` saves one ``case_InstrID_{instr_id}.json`` per episode with ``--save_pred``."""
+DUET_FILE_SPLIT = re.compile(r"^(?:submit|detail)_(?P<split>.+)\.json$")
+"""DUET's ``main_nav.py`` names its prediction files ``{submit|detail}_{env_name}.json``."""
+TRIPLE_LEN = 3
+
+TABLE_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("TL", "lengths"), ("NE", "nav_error"), ("OSR", "oracle_sr"), ("SR", "sr"), ("SPL", "spl"),
+    ("nDTW", "nDTW"), ("SDTW", "SDTW"), ("CLS", "CLS"),
+)
+"""(column, DUET aggregate key) of the comparison table; ``episodes`` follows."""
+PAIRED_METRICS: tuple[tuple[str, str], ...] = (("SR", "success"), ("SPL", "spl"))
+"""(column, per-episode key) of the metrics compared pairwise."""
+DEFAULT_RESAMPLES = 10_000
+DEFAULT_SEED = 0
+CONFIDENCE = 0.95
+MCNEMAR_EXACT_BELOW = 25
+"""Fewer discordant episodes than this: McNemar's exact binomial test (the chi-square approximation
+is poor for small counts); otherwise chi-square with continuity correction."""
+RESAMPLE_CHUNK = 2_000
+"""Bootstrap resamples drawn per block (bounds memory at ``chunk x paths`` floats)."""
+MISSING_SHOWN = 5
+"""Missing episode ids named in a refusal (then "...")."""
+OUTPUT_FILES = {"json": "compare.json", "markdown": "compare.md", "png": "compare.png"}
+
+
+@dataclass
+class AgentResults:
+    """One input: an agent's per-episode metrics (DUET's per-episode keys, rates 0/1) on one split."""
+
+    name: str
+    split: str
+    source: Path
+    kind: str
+    """``run``, ``duet``, ``mapgpt`` or ``submission``."""
+    episodes: dict[str, dict[str, float]]
+    """``instr_id`` -> :func:`episode_metrics` dict."""
+
+
+@dataclass(frozen=True)
+class Interval:
+    """A difference (agent - reference, x100) and its bootstrap interval."""
+
+    diff: float
+    low: float
+    high: float
+
+    def to_dict(self) -> dict[str, float]:
+        return {"diff": self.diff, "low": self.low, "high": self.high}
+
+    def text(self) -> str:
+        return f"{self.diff:+.2f} [{self.low:+.2f}, {self.high:+.2f}]"
+
+
+@dataclass(frozen=True)
+class McNemar:
+    """McNemar's test on paired successes: ``b`` = only the reference succeeded, ``c`` = only the agent."""
+
+    b: int
+    c: int
+    p_value: float
+    test: str
+    """``exact binomial`` or ``chi-square (continuity corrected)``."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"b": self.b, "c": self.c, "p_value": self.p_value, "test": self.test}
+
+
+@dataclass
+class SplitComparison:
+    """The table and paired statistics of one split."""
+
+    split: str
+    reference: str
+    episodes: int
+    rows: dict[str, dict[str, float]]
+    """agent -> column -> value (``episodes`` included)."""
+    paired: dict[str, dict[str, Interval]] = field(default_factory=dict)
+    """agent (not the reference) -> ``SR`` / ``SPL`` -> :class:`Interval`."""
+    mcnemar: dict[str, McNemar] = field(default_factory=dict)
+    dropped: dict[str, int] = field(default_factory=dict)
+    """With ``intersect``: agent -> episodes left out because another agent lacks them."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "split": self.split, "reference": self.reference, "episodes": self.episodes, "table": self.rows,
+            "paired": {a: {m: iv.to_dict() for m, iv in ivs.items()} for a, ivs in self.paired.items()},
+            "mcnemar": {a: t.to_dict() for a, t in self.mcnemar.items()},
+            "dropped": self.dropped,
+        }
+
+
+# --------------------------------------------------------------------------- statistics
+def path_of(instr_id: str) -> str:
+    """R2R's ``{path_id}_{k}`` -> ``path_id`` (the unit the bootstrap resamples)."""
+    return instr_id.rsplit("_", 1)[0]
+
+
+def bootstrap_draws(n_groups: int, resamples: int, seed: int) -> np.ndarray:
+    """``(resamples, n_groups)`` counts: how often each group is drawn in each resample of ``n_groups``
+    groups with replacement. Drawn once per split, so every agent and metric sees the same resamples."""
+    if n_groups < 1:
+        raise ValueError("the bootstrap needs at least one path")
+    if resamples < 1:
+        raise ValueError(f"resamples: must be >= 1, got {resamples}")
+    rng = np.random.default_rng(seed)
+    return rng.multinomial(n_groups, np.full(n_groups, 1.0 / n_groups), size=resamples).astype(np.float64)
+
+
+def paired_interval(diffs: np.ndarray, groups: np.ndarray, draws: np.ndarray,
+                    confidence: float = CONFIDENCE) -> tuple[float, float, float]:
+    """Mean of ``diffs`` and its percentile bootstrap interval, resampling whole groups.
+
+    ``groups[i]`` in ``0..G-1`` is episode ``i``'s path; ``draws`` comes from :func:`bootstrap_draws`
+    with ``G`` groups. A resample's statistic is the mean over the episodes of the drawn paths
+    (a path drawn twice counts twice), i.e. ``sum(count * path_sum) / sum(count * path_size)``.
+    """
+    diffs = np.asarray(diffs, dtype=np.float64)
+    n_groups = draws.shape[1]
+    sums = np.bincount(groups, weights=diffs, minlength=n_groups)
+    sizes = np.bincount(groups, minlength=n_groups).astype(np.float64)
+    stats = np.concatenate([
+        (draws[i:i + RESAMPLE_CHUNK] @ sums) / (draws[i:i + RESAMPLE_CHUNK] @ sizes)
+        for i in range(0, draws.shape[0], RESAMPLE_CHUNK)
+    ])
+    tail = (1.0 - confidence) / 2.0
+    low, high = np.quantile(stats, [tail, 1.0 - tail])
+    return float(diffs.mean()), float(low), float(high)
+
+
+def mcnemar(reference_success: Sequence[float], agent_success: Sequence[float]) -> McNemar:
+    """McNemar's two-sided test on paired 0/1 outcomes (see :data:`MCNEMAR_EXACT_BELOW`)."""
+    ref = np.asarray(reference_success, dtype=bool)
+    agent = np.asarray(agent_success, dtype=bool)
+    b = int(np.sum(ref & ~agent))
+    c = int(np.sum(agent & ~ref))
+    n = b + c
+    if n < MCNEMAR_EXACT_BELOW:
+        # Under H0 each discordant pair goes either way with probability 1/2: b ~ Binomial(n, 1/2).
+        tail = sum(math.comb(n, k) for k in range(min(b, c) + 1)) / 2.0 ** n
+        return McNemar(b, c, min(1.0, 2.0 * tail), "exact binomial")
+    chi2 = (abs(b - c) - 1.0) ** 2 / n
+    # Survival function of chi-square with 1 degree of freedom.
+    return McNemar(b, c, math.erfc(math.sqrt(chi2 / 2.0)), "chi-square (continuity corrected)")
+
+
+# --------------------------------------------------------------------------- reading inputs
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"{path}: not valid JSON ({exc})") from None
+
+
+def _read_run(path: Path) -> tuple[str | None, str | None, dict[str, dict[str, float]]]:
+    """(agent, split, episodes) of our run folder or ``results.jsonl``."""
+    results = path / RESULTS_FILE if path.is_dir() else path
+    run_file = results.parent / RUN_FILE
+    agent = split = None
+    if run_file.is_file():
+        run = _read_json(run_file)
+        agent, split = run.get("agent"), run.get("split")
+    if not results.is_file():
+        raise ConfigError(f"{path}: no {RESULTS_FILE} (not a run folder of tagavlm eval)")
+    # Read-only (evaluate.read_results would trim a torn last line of a run still writing).
+    episodes = {}
+    for n, line in enumerate(results.read_text(encoding="utf-8").splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            raise ConfigError(f"{results}: line {n} is not valid JSON") from None
+        if not isinstance(record, dict) or "instr_id" not in record:
+            raise ConfigError(f"{results}: line {n} is not a result record (no instr_id)")
+        if "metrics" not in record:
+            raise ConfigError(f"{results}: episode {record['instr_id']} has no metrics "
+                              "(a split without ground truth cannot be compared)")
+        episodes.setdefault(record["instr_id"], record["metrics"])
+    if not episodes:
+        raise ConfigError(f"{results}: no episodes")
+    return agent, split, episodes
+
+
+def detect_kind(path: Path) -> str:
+    """Which format ``path`` holds: ``run``, ``duet``, ``mapgpt`` or ``submission``."""
+    if not path.exists():
+        raise ConfigError(f"{path}: not found")
+    if path.is_dir():
+        if (path / RESULTS_FILE).is_file():
+            return "run"
+        if any(path.glob(f"{MAPGPT_CASE_PREFIX}*.json")):
+            return "mapgpt"
+        raise ConfigError(f"{path}: a folder with neither {RESULTS_FILE} (tagavlm eval) nor "
+                          f"{MAPGPT_CASE_PREFIX}*.json files (MapGPT --save_pred)")
+    if path.suffix == ".jsonl":
+        return "run"
+    data = _read_json(path)
+    if isinstance(data, dict):
+        if "instr_id" in data and "trajectory" in data:
+            return "mapgpt"
+        raise ConfigError(f"{path}: a JSON object that is not a MapGPT case file (no instr_id/trajectory)")
+    if not isinstance(data, list) or not data:
+        raise ConfigError(f"{path}: expected a non-empty JSON list of predictions")
+    first = data[0]
+    if not isinstance(first, dict) or "trajectory" not in first or not isinstance(first["trajectory"], list):
+        raise ConfigError(f"{path}: entry 0 has no 'trajectory' list")
+    steps = first["trajectory"]
+    if steps and isinstance(steps[0], list) and len(steps[0]) == TRIPLE_LEN \
+            and all(isinstance(x, (int, float)) for x in steps[0][1:]):
+        return "submission"
+    return "duet"
+
+
+def _split_from_name(path: Path) -> str | None:
+    match = DUET_FILE_SPLIT.match(path.name)
+    return match.group("split") if match else None
+
+
+class Scorer:
+    """Scores trajectories of one split against its ground truth (split files loaded once)."""
+
+    def __init__(self, data_dir: Path | None) -> None:
+        self.data_dir = data_dir
+        self._splits: dict[str, tuple[list[dict], dict[str, dict]]] = {}
+        self._connectivity = None
+
+    def _load(self, split: str, source: Path) -> tuple[list[dict], dict[str, dict]]:
+        if self.data_dir is None:
+            raise ConfigError(f"{source}: --data-dir is needed to score it against the {split} ground truth")
+        if split not in self._splits:
+            from harness_adapters.builtin.connectivity import Connectivity
+            from harness_adapters.builtin.episodes import load_episodes
+
+            if self._connectivity is None:
+                self._connectivity = Connectivity(self.data_dir)
+            episodes = load_episodes(self.data_dir, split)
+            self._splits[split] = (episodes, {e["instr_id"]: e for e in episodes})
+        return self._splits[split]
+
+    def score(self, split: str, source: Path, trajectories: Mapping[str, list[list[str]]]) -> dict[str, dict]:
+        """``instr_id`` -> metrics for DUET-style nested trajectories; unknown ids are named."""
+        _, by_id = self._load(split, source)
+        out = {}
+        for instr_id, trajectory in trajectories.items():
+            item = by_id.get(instr_id)
+            if item is None:
+                raise ConfigError(f"{source}: instr_id {instr_id!r} is not an episode of {split}")
+            if "distance" not in item and len(item["path"]) < 2:
+                raise ConfigError(f"{source}: {split} has no ground truth (instr_id {instr_id})")
+            distances = self._connectivity.shortest_distances[item["scan"]]
+            try:
+                out[instr_id] = episode_metrics(distances, trajectory, item["path"])
+            except (KeyError, ValueError) as exc:
+                raise ConfigError(f"{source}: instr_id {instr_id}: {exc}") from None
+        return out
+
+    def validate_submission(self, split: str, source: Path, entries: list) -> None:
+        from harness_adapters.builtin.submission import SubmissionError, validate_submission
+
+        episodes, _ = self._load(split, source)
+        try:
+            validate_submission(entries, episodes, self._connectivity, require_all=False)
+        except SubmissionError as exc:
+            raise ConfigError(f"{source}: {exc}") from None
+
+
+def _nested_from_triples(triples: list) -> list[list[str]]:
+    """A leaderboard trajectory as DUET's nested path: one hop per change of viewpoint."""
+    viewpoints = [t[0] for t in triples]
+    nested = [[viewpoints[0]]]
+    for prev, vp in zip(viewpoints[:-1], viewpoints[1:]):
+        if vp != prev:
+            nested.append([vp])
+    return nested
+
+
+def _entries(path: Path, kind: str) -> list:
+    if kind == "mapgpt" and path.is_dir():
+        return [_read_json(p) for p in sorted(path.glob(f"{MAPGPT_CASE_PREFIX}*.json"))]
+    data = _read_json(path)
+    return [data] if isinstance(data, dict) else data
+
+
+def _trajectories(path: Path, entries: list) -> dict[str, list[list[str]]]:
+    out: dict[str, list[list[str]]] = {}
+    for n, entry in enumerate(entries):
+        if not isinstance(entry, dict) or "instr_id" not in entry or "trajectory" not in entry:
+            raise ConfigError(f"{path}: entry {n} has no instr_id/trajectory")
+        trajectory = entry["trajectory"]
+        if not isinstance(trajectory, list) or not trajectory \
+                or not all(isinstance(step, list) and all(isinstance(v, str) for v in step) for step in trajectory):
+            raise ConfigError(f"{path}: entry {n} (instr_id {entry['instr_id']}): trajectory must be "
+                              "[[start], [viewpoints...], ...]")
+        if entry["instr_id"] in out:
+            raise ConfigError(f"{path}: instr_id {entry['instr_id']} appears twice")
+        out[str(entry["instr_id"])] = trajectory
+    return out
+
+
+def load_results(path: str | Path, split: str | None = None, data_dir: str | Path | None = None,
+                 name: str | None = None, scorer: Scorer | None = None) -> AgentResults:
+    """Read one input (any format of the module docstring) into :class:`AgentResults`.
+
+    ``split`` names the split of inputs that do not record it (DUET's files are named after it);
+    a run folder of another split is refused. ``data_dir`` is needed for every input but our runs.
+    """
+    path = Path(path)
+    kind = detect_kind(path)
+    scorer = scorer or Scorer(Path(data_dir) if data_dir is not None else None)
+    if kind == "run":
+        agent, run_split, episodes = _read_run(path)
+        if split is not None and run_split is not None and run_split != split:
+            raise ConfigError(f"{path}: a run on {run_split}, not on --split {split}")
+        run_split = run_split or split
+        if run_split is None:
+            raise ConfigError(f"{path}: no {RUN_FILE} next to it says the split; pass --split")
+        default_name = agent or path.stem
+        return AgentResults(name or default_name, run_split, path, kind, episodes)
+    file_split = _split_from_name(path) if kind == "duet" or kind == "submission" else None
+    split = split or file_split
+    if split is None:
+        raise ConfigError(f"{path}: the split is not in the file name; pass --split")
+    entries = _entries(path, kind)
+    if kind == "submission":
+        scorer.validate_submission(split, path, entries)
+        trajectories = {e["instr_id"]: _nested_from_triples(e["trajectory"]) for e in entries}
+    else:
+        trajectories = _trajectories(path, entries)
+    episodes = scorer.score(split, path, trajectories)
+    return AgentResults(name or (path.name if path.is_dir() else path.stem), split, path, kind, episodes)
+
+
+# --------------------------------------------------------------------------- comparison
+def table_row(episodes: Sequence[Mapping[str, float]]) -> dict[str, float]:
+    """The comparison table's row (DUET's aggregates, rates x100) and the episode count."""
+    means = aggregate(list(episodes))
+    row = {column: means[key] for column, key in TABLE_COLUMNS}
+    row["episodes"] = len(episodes)
+    return row
+
+
+def _missing_text(missing: Sequence[str]) -> str:
+    shown = ", ".join(sorted(missing)[:MISSING_SHOWN])
+    return shown + (", ..." if len(missing) > MISSING_SHOWN else "")
+
+
+def compare_split(agents: Sequence[AgentResults], reference: str, intersect: bool = False,
+                  resamples: int = DEFAULT_RESAMPLES, seed: int = DEFAULT_SEED) -> SplitComparison:
+    """Table and paired statistics of agents on one split (``reference`` among them)."""
+    by_name = {a.name: a for a in agents}
+    if reference not in by_name:
+        raise ConfigError(f"--reference {reference!r} is not among the agents ({', '.join(by_name)})")
+    split = agents[0].split
+    ref = by_name[reference]
+    ref_ids = set(ref.episodes)
+    shared = set(ref_ids)
+    for agent in agents:
+        ids = set(agent.episodes)
+        if ids == ref_ids:
+            continue
+        if not intersect:
+            missing, extra = ref_ids - ids, ids - ref_ids
+            parts = []
+            if missing:
+                parts.append(f"lacks {len(missing)} of the reference's {len(ref_ids)} episodes ({_missing_text(missing)})")
+            if extra:
+                parts.append(f"has {len(extra)} episodes the reference lacks ({_missing_text(extra)})")
+            raise ConfigError(f"{agent.source}: agent {agent.name!r} on {split} {' and '.join(parts)}; "
+                              "paired statistics need the same episodes (pass --intersect to use the shared ones)")
+        shared &= ids
+    if not shared:
+        raise ConfigError(f"{split}: the agents share no episodes")
+    ids = sorted(shared)
+    dropped = {a.name: len(a.episodes) - len(ids) for a in agents if len(a.episodes) != len(ids)}
+    result = SplitComparison(split, reference, len(ids),
+                             {a.name: table_row([a.episodes[i] for i in ids]) for a in agents}, dropped=dropped)
+    path_index: dict[str, int] = {}
+    groups = np.array([path_index.setdefault(path_of(i), len(path_index)) for i in ids])
+    draws = bootstrap_draws(len(path_index), resamples, seed)
+    ref_values = {key: np.array([ref.episodes[i][key] for i in ids], dtype=np.float64) for _, key in PAIRED_METRICS}
+    for agent in agents:
+        if agent.name == reference:
+            continue
+        intervals = {}
+        for column, key in PAIRED_METRICS:
+            values = np.array([agent.episodes[i][key] for i in ids], dtype=np.float64)
+            diff, low, high = paired_interval((values - ref_values[key]) * PERCENT, groups, draws)
+            intervals[column] = Interval(diff, low, high)
+        result.paired[agent.name] = intervals
+        result.mcnemar[agent.name] = mcnemar(ref_values["success"], [agent.episodes[i]["success"] for i in ids])
+    return result
+
+
+def compare(agents: Sequence[AgentResults], reference: str | None = None, intersect: bool = False,
+            resamples: int = DEFAULT_RESAMPLES, seed: int = DEFAULT_SEED) -> list[SplitComparison]:
+    """One :class:`SplitComparison` per split, in the order the splits first appear.
+
+    ``reference`` defaults to the first agent; on a split where it has no results, that split's
+    first agent is the reference.
+    """
+    if not agents:
+        raise ConfigError("nothing to compare: give at least one run or file")
+    names = [a.name for a in agents]
+    duplicates = sorted({n for n in names if names.count(n) > 1})
+    for name in duplicates:
+        splits = [a.split for a in agents if a.name == name]
+        if len(set(splits)) < len(splits):
+            raise ConfigError(f"two inputs are named {name!r} on the same split; name them with --name")
+    if reference is not None and reference not in names:
+        raise ConfigError(f"--reference {reference!r} is not among the agents ({', '.join(dict.fromkeys(names))})")
+    reference = reference or names[0]
+    splits: dict[str, list[AgentResults]] = {}
+    for agent in agents:
+        splits.setdefault(agent.split, []).append(agent)
+    out = []
+    for split, members in splits.items():
+        ref = reference if any(a.name == reference for a in members) else members[0].name
+        out.append(compare_split(members, ref, intersect, resamples, seed))
+    return out
+
+
+# --------------------------------------------------------------------------- output
+def _markdown(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    widths = [max(len(header[i]), *(len(r[i]) for r in rows)) for i in range(len(header))]
+
+    def fmt(items: Sequence[str]) -> str:
+        return "| " + " | ".join([items[0].ljust(widths[0])] + [s.rjust(w) for s, w in zip(items[1:], widths[1:])]) + " |"
+
+    rule = "| " + " | ".join(["-" * widths[0]] + ["-" * (w - 1) + ":" for w in widths[1:]]) + " |"
+    return "\n".join([fmt(header), rule, *(fmt(r) for r in rows)])
+
+
+def split_markdown(result: SplitComparison) -> str:
+    """The split's metrics table and its paired-statistics table, as Markdown."""
+    columns = [c for c, _ in TABLE_COLUMNS]
+    metrics = _markdown(["agent", *columns, "episodes"],
+                        [[a, *(f"{row[c]:.2f}" for c in columns), str(int(row["episodes"]))]
+                         for a, row in result.rows.items()])
+    lines = [f"### {result.split}: {result.episodes} episodes, reference {result.reference}", "", metrics]
+    if result.dropped:
+        lines += ["", "With --intersect, left out: " + ", ".join(f"{a} {n}" for a, n in result.dropped.items())]
+    if result.paired:
+        stats = [[a, iv["SR"].text(), iv["SPL"].text(), f"{result.mcnemar[a].b}/{result.mcnemar[a].c}",
+                  f"{result.mcnemar[a].p_value:.3g}", result.mcnemar[a].test]
+                 for a, iv in result.paired.items()]
+        lines += ["", f"Difference from {result.reference} (x100, paired bootstrap {CONFIDENCE:.0%} interval over paths); "
+                  "McNemar on SR (b = only the reference succeeded, c = only the agent):", "",
+                  _markdown(["agent", "ΔSR [95% CI]", "ΔSPL [95% CI]", "McNemar b/c", "p", "test"], stats)]
+    return "\n".join(lines)
+
+
+def to_markdown(results: Sequence[SplitComparison]) -> str:
+    return "\n\n".join(split_markdown(r) for r in results) + "\n"
+
+
+def plot_comparison(results: Sequence[SplitComparison], out_path: str | Path) -> Path:
+    """One row of panels per split: SR and SPL bars per agent, and the differences from the
+    reference with their 95% intervals as error bars."""
+    from harness_adapters.analysis.plotting import _pyplot
+
+    plt = _pyplot()
+    fig, axes = plt.subplots(len(results), 2, figsize=(11, 3.6 * len(results)), squeeze=False)
+    width = 0.38
+    for (ax_abs, ax_diff), result in zip(axes, results):
+        agents = list(result.rows)
+        x = np.arange(len(agents))
+        for offset, (column, _) in zip((-width / 2, width / 2), PAIRED_METRICS):
+            ax_abs.bar(x + offset, [result.rows[a][column] for a in agents], width, label=column)
+        ax_abs.set_xticks(x, agents, rotation=20, ha="right")
+        ax_abs.set_title(f"{result.split} ({result.episodes} episodes)")
+        ax_abs.legend()
+        others = [a for a in agents if a in result.paired]
+        xo = np.arange(len(others))
+        for offset, (column, _) in zip((-width / 2, width / 2), PAIRED_METRICS):
+            ivs = [result.paired[a][column] for a in others]
+            diffs = np.array([iv.diff for iv in ivs])
+            errors = np.array([[iv.diff - iv.low for iv in ivs], [iv.high - iv.diff for iv in ivs]])
+            ax_diff.bar(xo + offset, diffs, width, yerr=errors if others else None, capsize=4, label=f"Δ{column}")
+        ax_diff.axhline(0.0, color="black", linewidth=0.8)
+        ax_diff.set_xticks(xo, others, rotation=20, ha="right")
+        ax_diff.set_title(f"difference from {result.reference}, {CONFIDENCE:.0%} interval")
+        ax_diff.legend()
+    fig.tight_layout()
+    out = Path(out_path)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+def write_outputs(results: Sequence[SplitComparison], folder: str | Path, inputs: Sequence[AgentResults],
+                  resamples: int, seed: int) -> dict[str, Path]:
+    """``compare.json``, ``compare.md`` and ``compare.png`` in ``folder``."""
+    out = Path(folder)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {key: out / name for key, name in OUTPUT_FILES.items()}
+    payload = {
+        "inputs": [{"name": a.name, "split": a.split, "kind": a.kind, "source": str(a.source),
+                    "episodes": len(a.episodes)} for a in inputs],
+        "bootstrap": {"resamples": resamples, "seed": seed, "confidence": CONFIDENCE, "unit": "path"},
+        "splits": [r.to_dict() for r in results],
+    }
+    paths["json"].write_text(json.dumps(payload, indent=2) + "\n", encoding="utf-8")
+    paths["markdown"].write_text(to_markdown(results), encoding="utf-8")
+    plot_comparison(results, paths["png"])
+    return paths
