@@ -36,9 +36,8 @@ from typing import Any
 
 import numpy as np
 
-from tagavlm_plugin.config_utils import ConfigError
-
 from harness_adapters.builtin.metrics import PERCENT, aggregate, episode_metrics
+from tagavlm_plugin.config_utils import ConfigError
 
 RESULTS_FILE = "results.jsonl"
 RUN_FILE = "run.json"
@@ -407,7 +406,8 @@ def compare_split(agents: Sequence[AgentResults], reference: str, intersect: boo
             missing, extra = ref_ids - ids, ids - ref_ids
             parts = []
             if missing:
-                parts.append(f"lacks {len(missing)} of the reference's {len(ref_ids)} episodes ({_missing_text(missing)})")
+                parts.append(f"lacks {len(missing)} of the reference's {len(ref_ids)} episodes "
+                             f"({_missing_text(missing)})")
             if extra:
                 parts.append(f"has {len(extra)} episodes the reference lacks ({_missing_text(extra)})")
             raise ConfigError(f"{agent.source}: agent {agent.name!r} on {split} {' and '.join(parts)}; "
@@ -469,7 +469,8 @@ def _markdown(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     widths = [max(len(header[i]), *(len(r[i]) for r in rows)) for i in range(len(header))]
 
     def fmt(items: Sequence[str]) -> str:
-        return "| " + " | ".join([items[0].ljust(widths[0])] + [s.rjust(w) for s, w in zip(items[1:], widths[1:])]) + " |"
+        cells = [items[0].ljust(widths[0])] + [s.rjust(w) for s, w in zip(items[1:], widths[1:])]
+        return "| " + " | ".join(cells) + " |"
 
     rule = "| " + " | ".join(["-" * widths[0]] + ["-" * (w - 1) + ":" for w in widths[1:]]) + " |"
     return "\n".join([fmt(header), rule, *(fmt(r) for r in rows)])
@@ -488,8 +489,8 @@ def split_markdown(result: SplitComparison) -> str:
         stats = [[a, iv["SR"].text(), iv["SPL"].text(), f"{result.mcnemar[a].b}/{result.mcnemar[a].c}",
                   f"{result.mcnemar[a].p_value:.3g}", result.mcnemar[a].test]
                  for a, iv in result.paired.items()]
-        lines += ["", f"Difference from {result.reference} (x100, paired bootstrap {CONFIDENCE:.0%} interval over paths); "
-                  "McNemar on SR (b = only the reference succeeded, c = only the agent):", "",
+        lines += ["", f"Difference from {result.reference} (x100, paired bootstrap {CONFIDENCE:.0%} interval over "
+                  "paths); McNemar on SR (b = only the reference succeeded, c = only the agent):", "",
                   _markdown(["agent", "ΔSR [95% CI]", "ΔSPL [95% CI]", "McNemar b/c", "p", "test"], stats)]
     return "\n".join(lines)
 

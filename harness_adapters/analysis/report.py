@@ -74,15 +74,24 @@ def _cell(value: float) -> str:
     return "—" if math.isnan(value) else f"{value:.2f}"
 
 
-def markdown_table(rows: Mapping[str, Mapping[str, float]], bold_best: bool = False) -> str:
+def interval_header(column: str, reference: str) -> str:
+    """Header of the column that follows ``column`` with each agent's paired interval against ``reference``."""
+    return f"Δ{column} vs {reference} [95% CI]"
+
+
+def markdown_table(rows: Mapping[str, Mapping[str, float]], bold_best: bool = False,
+                   intervals: Mapping[str, Mapping[str, str]] | None = None, reference: str | None = None) -> str:
     """A Markdown table, one row per agent, columns aligned so it also reads well in a terminal.
 
     With ``bold_best`` the best value of each column is wrapped in ``**`` (for README/HTML use);
-    leave it off for terminal output.
+    leave it off for terminal output. ``intervals`` (agent -> column -> text, e.g. ``"SR": "+12.1
+    [+8.0, +16.3]"``, from :mod:`harness_adapters.analysis.compare`) adds after each of those columns
+    one with the agent's difference from ``reference``; agents without one (the reference) show "—".
     """
     if not rows:
         raise ValueError("no rows: the table needs at least one agent")
     columns = [short for short, _ in TABLE_COLUMNS]
+    with_interval = sorted({c for ivs in (intervals or {}).values() for c in ivs}, key=columns.index)
     cells = []
     for agent, row in rows.items():
         line = [agent]
@@ -93,8 +102,14 @@ def markdown_table(rows: Mapping[str, Mapping[str, float]], bold_best: bool = Fa
             if best is not None and not math.isnan(value) and value == best:
                 text = f"**{text}**"
             line.append(text)
+            if c in with_interval:
+                line.append((intervals or {}).get(agent, {}).get(c, "—"))
         cells.append(line)
-    header = ["agent"] + columns
+    header = ["agent"]
+    for c in columns:
+        header.append(c)
+        if c in with_interval:
+            header.append(interval_header(c, reference or "reference"))
     widths = [max(len(header[i]), *(len(r[i]) for r in cells)) for i in range(len(header))]
 
     def fmt(items: Sequence[str]) -> str:
@@ -185,12 +200,15 @@ def write_report(
     title: str = "TagaVLM evaluation",
     notes: Sequence[str] = (),
     extra: Mapping[str, Any] | None = None,
+    intervals: Mapping[str, Mapping[str, str]] | None = None,
+    reference: str | None = None,
 ) -> ReportPaths:
     """Write metrics.json, table.md, metrics.png and report.html into ``folder``.
 
     ``agent_metrics`` maps an agent's display name to its DUET-keyed metrics (the eval runner's
     ``metrics.json``); ``episode_pngs`` are (already written PNG, caption) pairs, ideally inside
-    ``folder/episodes``; ``extra`` is stored under ``"run"`` in metrics.json (config, timings).
+    ``folder/episodes``; ``extra`` is stored under ``"run"`` in metrics.json (config, timings);
+    ``intervals`` / ``reference`` add the paired-interval columns to table.md (see :func:`markdown_table`).
     """
     from harness_adapters.analysis.plotting import plot_metrics_bars
 
@@ -207,7 +225,8 @@ def write_report(
     )
     payload = {"table": rows, "agents": {k: dict(v) for k, v in agent_metrics.items()}, "run": dict(extra or {})}
     paths.metrics_json.write_text(json.dumps(payload, indent=2, sort_keys=False, default=str) + "\n", encoding="utf-8")
-    paths.table_md.write_text(markdown_table(rows, bold_best=True) + "\n", encoding="utf-8")
+    paths.table_md.write_text(markdown_table(rows, bold_best=True, intervals=intervals, reference=reference) + "\n",
+                              encoding="utf-8")
     plot_metrics_bars(rows, paths.bars_png, title=title)
 
     def rel(p: Path) -> str:

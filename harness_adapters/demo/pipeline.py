@@ -13,8 +13,10 @@ On a machine with no Matterport data and no GPU it shows the whole system workin
    the same time, one process each (:func:`train_variants`);
 5. **eval**: both models and the ``random`` / ``stop`` / ``shortest`` baselines on synthetic
    ``val_unseen`` through the built-in harness (:func:`harness_adapters.builtin.evaluate.run_evaluation`);
-6. **report**: one table (printed), ``metrics.json``, ``table.md``, a bar chart, top-down maps of a
-   few episodes and ``report.html`` (:mod:`harness_adapters.analysis.report`, :mod:`harness_adapters.analysis.plotting`).
+6. **report**: one table (printed; each agent's SR and SPL with the paired bootstrap 95% interval
+   of its difference from ``random``, :mod:`harness_adapters.analysis.compare`), ``metrics.json``,
+   ``table.md``, a bar chart, top-down maps of a few episodes and ``report.html``
+   (:mod:`harness_adapters.analysis.report`, :mod:`harness_adapters.analysis.plotting`).
 
 Every expensive product is cached under the cache folder (``--cache``, ``$TAGAVLM_CACHE`` or
 ``.cache/demo``) in a sub-folder named by the hash of everything that determines it, so a second
@@ -36,11 +38,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from tagavlm_plugin.config_utils import ConfigError, apply_overrides, from_dict, read_yaml, to_dict
-from tagavlm_plugin.prompt import PromptConfig
-
 from harness_adapters.synthetic.render import RenderConfig
 from harness_adapters.synthetic.world import WorldConfig
+from tagavlm_plugin.config_utils import ConfigError, apply_overrides, from_dict, read_yaml, to_dict
+from tagavlm_plugin.prompt import PromptConfig
 
 DEFAULT_DEMO_CONFIG = Path("eval_configs/demo.yaml")
 """The shipped demo preset; its values equal the defaults of :class:`DemoConfig`."""
@@ -61,6 +62,8 @@ and the node markup then become a few tokens each); instructions are all added."
 MAX_RENDER_WORKERS = 4
 """Processes that render the world's houses (one per core up to this); every house is a function of
 ``(seed, index)``, so the images are the same bytes for any count."""
+PAIRED_REFERENCE = "random"
+"""The table's interval columns give each agent's SR / SPL difference from this baseline."""
 ALL_TRAINABLE = ["vision_tower", "projector", "image_newline", "llm", "star"]
 """Nothing is pretrained in the demo, so every part is trained (the paper freezes SigLIP)."""
 
@@ -335,7 +338,13 @@ def train_config(cfg: DemoConfig, variant: str, world: Any, sap_folder: Path, to
                  output_dir: Path) -> Any:
     """The :class:`~tagavlm_plugin.training.config.TrainConfig` of one model variant."""
     from tagavlm_plugin.training.config import (
-        BatchSection, CheckpointSection, DataSection, LoggingSection, ModelSection, OptimSection, TrainConfig,
+        BatchSection,
+        CheckpointSection,
+        DataSection,
+        LoggingSection,
+        ModelSection,
+        OptimSection,
+        TrainConfig,
     )
 
     if variant not in MODEL_VARIANTS:
@@ -549,12 +558,30 @@ def pick_episodes(results_path: Path, count: int) -> list[str]:
     return chosen
 
 
+def paired_against_reference(runs: Path, agents: list[str], reference: str = PAIRED_REFERENCE) -> Any:
+    """Each agent's SR / SPL difference from ``reference`` with its paired bootstrap 95% interval over
+    paths (:func:`harness_adapters.analysis.compare.compare_split` on the runs' ``results.jsonl``), or
+    ``None`` when ``reference`` was not evaluated."""
+    from harness_adapters.analysis.compare import compare_split, load_results
+
+    if reference not in agents:
+        return None
+    return compare_split([load_results(runs / agent, name=agent) for agent in agents], reference)
+
+
+def interval_cells(paired: Any) -> dict[str, dict[str, str]]:
+    """``agent -> column -> "+12.10 [+8.02, +16.31]"`` for the report's interval columns."""
+    if paired is None:
+        return {}
+    return {agent: {column: iv.text() for column, iv in ivs.items()} for agent, ivs in paired.paired.items()}
+
+
 def write_demo_report(cfg: DemoConfig, world: Any, metrics: dict[str, dict[str, Any]], runs: Path,
-                      extra: dict[str, Any]) -> Any:
+                      extra: dict[str, Any], paired: Any = None) -> Any:
     """The report folder from the evaluation runs (episode maps of the full model)."""
-    from harness_adapters.builtin.evaluate import RESULTS_FILE
     from harness_adapters.analysis.plotting import plot_results
     from harness_adapters.analysis.report import REPORT_FILES, write_report
+    from harness_adapters.builtin.evaluate import RESULTS_FILE
 
     folder = Path(cfg.output_dir) / "report"
     episodes_dir = folder / REPORT_FILES["episodes"]
@@ -570,8 +597,12 @@ def write_demo_report(cfg: DemoConfig, world: Any, metrics: dict[str, dict[str, 
         f"{len(world.scans[EVAL_SPLIT])} unseen evaluation houses, {metrics[shown]['episodes']} "
         f"{EVAL_SPLIT} episodes. Rates x100, lengths in metres.",
     ]
+    if paired is not None:
+        notes.append(f"Δ columns: difference from {paired.reference} on the same episodes with a paired bootstrap "
+                     f"95% interval that resamples paths (a path's instructions are not independent).")
     return write_report(folder, metrics, list(zip(pngs, captions)), title="TagaVLM demo: synthetic val_unseen",
-                        notes=notes, extra=extra)
+                        notes=notes, extra=extra, intervals=interval_cells(paired),
+                        reference=paired.reference if paired is not None else None)
 
 
 def run_demo(cfg: DemoConfig, retrain: bool = False, log: Log = _stderr_log) -> DemoResult:
@@ -620,17 +651,20 @@ def run_demo(cfg: DemoConfig, retrain: bool = False, log: Log = _stderr_log) -> 
         timings[name] = time.perf_counter() - t0
 
     name, t0 = phase("report", f"report: {Path(cfg.output_dir) / 'report'}")
+    paired = paired_against_reference(runs, list(metrics))
     extra = {"config": to_dict(cfg), "world_fingerprint": world.fingerprint, "timings_s": timings,
-             "cached": cached, "checkpoints": {k: str(v) for k, v in checkpoints.items()}}
-    report = write_demo_report(cfg, world, metrics, runs, extra)
+             "cached": cached, "checkpoints": {k: str(v) for k, v in checkpoints.items()},
+             "paired": paired.to_dict() if paired is not None else None}
+    report = write_demo_report(cfg, world, metrics, runs, extra, paired)
     timings[name] = time.perf_counter() - t0
-    table = markdown_table({agent: table_row(m, source=f"metrics of {agent}") for agent, m in metrics.items()})
+    table = markdown_table({agent: table_row(m, source=f"metrics of {agent}") for agent, m in metrics.items()},
+                           intervals=interval_cells(paired), reference=PAIRED_REFERENCE)
     return DemoResult(metrics=metrics, table_markdown=table, report=report, timings=timings, cached=cached,
                       checkpoints=checkpoints)
 
 
 __all__ = [
     "DEFAULT_DEMO_CONFIG", "DemoConfig", "DemoEvalSection", "DemoModelSection", "DemoResult", "DemoTrainSection",
-    "ensure_trained", "load_demo_config", "pick_episodes", "run_demo", "train_config", "train_run_dir",
-    "train_variants", "usable_cores",
+    "ensure_trained", "load_demo_config", "paired_against_reference", "pick_episodes", "run_demo", "train_config",
+    "train_run_dir", "train_variants", "usable_cores",
 ]

@@ -215,3 +215,17 @@ def test_reference_defaults_to_the_first_and_splits_get_their_own_tables():
     assert results[0].paired["b"]["SPL"].diff == pytest.approx(50 * 2 / 6)
     with pytest.raises(ConfigError, match="--reference"):
         compare([agent("a", "s1", [1])], reference="z")
+
+
+def test_the_report_table_puts_each_interval_after_its_column():
+    from harness_adapters.analysis.report import markdown_table
+
+    rows = {"random": {"TL": 1, "NE": 2, "OSR": 3, "SR": 4, "SPL": 5, "nDTW": 6},
+            "model": {"TL": 1, "NE": 2, "OSR": 3, "SR": 9, "SPL": 8, "nDTW": 6}}
+    table = markdown_table(rows, intervals={"model": {"SR": "+5.00 [+1.00, +9.00]", "SPL": "+3.00 [+0.00, +6.00]"}},
+                           reference="random")
+    header, _, random_row, model_row = ([c.strip() for c in line.split("|")[1:-1]] for line in table.splitlines())
+    assert header == ["agent", "TL", "NE", "OSR", "SR", "ΔSR vs random [95% CI]", "SPL", "ΔSPL vs random [95% CI]",
+                      "nDTW"]
+    assert random_row[5] == "—" and model_row[5] == "+5.00 [+1.00, +9.00]" and model_row[7] == "+3.00 [+0.00, +6.00]"
+    assert "Δ" not in markdown_table(rows)

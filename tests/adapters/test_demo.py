@@ -115,12 +115,20 @@ def test_reduced_demo_end_to_end_then_from_cache(tmp_path):
         assert first.metrics[agent]["episodes"] == 4
     lines = first.table_markdown.splitlines()
     assert [line.split("|")[1].strip() for line in lines[2:]] == agents
+    header = [c.strip() for c in lines[0].split("|")[2:-1]]
+    assert header[header.index("SR") + 1] == "ΔSR vs random [95% CI]"
+    assert header[header.index("SPL") + 1] == "ΔSPL vs random [95% CI]"
+    cells = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]] for line in lines[2:]}
+    assert cells["random"][header.index("SR") + 1] == "—"
+    gap = first.metrics["shortest"]["sr"] - first.metrics["random"]["sr"]
+    assert cells["shortest"][header.index("SR") + 1].startswith(f"{gap:+.2f} [")
     assert not any(first.cached.values()), first.cached
 
     report = first.report
     saved = json.loads(report.metrics_json.read_text())
     assert set(saved["table"]) == set(agents) and saved["run"]["world_fingerprint"]
-    assert "| tagavlm " in report.table_md.read_text()
+    assert "| tagavlm " in report.table_md.read_text() and "ΔSPL vs random" in report.table_md.read_text()
+    assert set(saved["run"]["paired"]["paired"]) == set(agents) - {"random"}
     assert_not_blank(report.bars_png, (400, 300))
     assert len(report.episode_pngs) == 2
     for png in report.episode_pngs:
