@@ -30,6 +30,7 @@ train:
   per_device_batch_size: 16
   seed: 0
   num_workers: 1
+  threads: 1                # per variant, whatever the cores: the thread count changes the weights' bytes
   parallel: true            # both variants at once, one process each (1.18x the steps/s on 2 cores)
 eval:
   baselines: [random, stop, shortest]

@@ -27,6 +27,7 @@ run with the same config only evaluates, and a changed field retrains exactly wh
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -36,7 +37,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 from harness_adapters.synthetic.render import RenderConfig
 from harness_adapters.synthetic.world import WorldConfig
@@ -116,15 +117,22 @@ class DemoTrainSection:
     seed: int = 0
     num_workers: int = 1
     """Background threads that collate the next step while the model trains."""
+    threads: int = 1
+    """Torch threads of each variant's training, in parallel or in turn, whatever the machine's cores.
+    The thread count changes float rounding, hence the checkpoint's bytes and the table: fixed here
+    (and part of the cache key), the weights no longer depend on the core count or on ``parallel``.
+    One is also the fast choice for the tiny model (see ``parallel``)."""
     parallel: bool = True
-    """Train the model variants at the same time, one process each with an equal share of the cores
-    (on 2 cores 1.18x the steps per second of training them in turn with both cores each,
-    ``benchmarks/demo_training.py``: the tiny model uses one core better than two). Off, or with
-    one core, they train in turn."""
+    """Train the model variants at the same time, one process each (on 2 cores 1.18x the steps per
+    second of training them in turn with both cores each, ``benchmarks/demo_training.py``: the tiny
+    model uses one core better than two). Off, or with fewer cores than variants, they train in turn
+    (with ``threads`` threads either way, so the weights are the same)."""
 
     def __post_init__(self) -> None:
         if self.max_steps < 1:
             raise ConfigError(f"train.max_steps: must be >= 1, got {self.max_steps}")
+        if self.threads < 1:
+            raise ConfigError(f"train.threads: must be >= 1, got {self.threads}")
         if not self.lr > 0:
             raise ConfigError(f"train.lr: must be > 0, got {self.lr}")
         if self.effective_batch_size % self.per_device_batch_size:
@@ -397,13 +405,27 @@ def ensure_trained(cfg: DemoConfig, variant: str, world: Any, sap_folder: Path, 
         config = dataclasses.replace(config, logging=dataclasses.replace(config.logging, progress_bar=False))
     recipe = SapRecipe(config)
     started = time.perf_counter()
-    try:
-        recipe.setup()
-        recipe.train()
-    finally:
-        recipe.cleanup()
+    with torch_threads(cfg.train.threads):
+        try:
+            recipe.setup()
+            recipe.train()
+        finally:
+            recipe.cleanup()
     _mark_done(run_dir, {"seconds": time.perf_counter() - started, "steps": cfg.train.max_steps})
     return final, False
+
+
+@contextlib.contextmanager
+def torch_threads(count: int) -> Iterator[None]:
+    """Run the block with ``count`` torch intra-op threads, then restore the previous count."""
+    import torch
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
 
 
 def usable_cores() -> int:
@@ -415,11 +437,8 @@ def usable_cores() -> int:
 
 
 def _train_worker(cfg: DemoConfig, variant: str, world: Any, sap_folder: Path, tokenizer: Path, cache: Path,
-                  retrain: bool, threads: int) -> tuple[Path, float]:
+                  retrain: bool) -> tuple[Path, float]:
     """One variant's training in a child process of :func:`train_variants`: (checkpoint, seconds)."""
-    import torch
-
-    torch.set_num_threads(threads)
     started = time.perf_counter()
     final, _ = ensure_trained(cfg, variant, world, sap_folder, tokenizer, cache, retrain, progress_bar=False)
     return final, time.perf_counter() - started
@@ -445,8 +464,8 @@ def train_variants(cfg: DemoConfig, variants: list[str], world: Any, sap_folder:
                    poll_s: float = 15.0) -> dict[str, tuple[Path, bool, float]]:
     """Train (or reuse) every variant: ``variant -> (checkpoint, was_cached, seconds)``.
 
-    With ``cfg.train.parallel``, two or more variants to train and at least two cores, each trains
-    in its own process (``spawn``) with ``cores // variants`` threads, and progress is logged every
+    With ``cfg.train.parallel``, two or more variants to train and at least as many cores, each trains
+    in its own process (``spawn``), and progress is logged every
     ``poll_s`` seconds from the runs' metrics logs. A variant that fails does not stop the others:
     they finish and are cached, then a RuntimeError names every failed variant and its error.
     """
@@ -463,7 +482,7 @@ def train_variants(cfg: DemoConfig, variants: list[str], world: Any, sap_folder:
         else:
             todo.append(variant)
     cores = usable_cores()
-    if not cfg.train.parallel or len(todo) < 2 or cores < 2:
+    if not cfg.train.parallel or len(todo) < 2 or cores < len(todo):
         for variant in todo:
             log(f"train: {variant}, {cfg.train.max_steps} steps of {cfg.train.effective_batch_size} samples")
             started = time.perf_counter()
@@ -474,12 +493,12 @@ def train_variants(cfg: DemoConfig, variants: list[str], world: Any, sap_folder:
     import multiprocessing
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
-    threads = max(1, cores // len(todo))
+    threads = cfg.train.threads
     log(f"train: {', '.join(todo)} at the same time ({len(todo)} processes x {threads} thread"
         f"{'s' if threads > 1 else ''}), {cfg.train.max_steps} steps of {cfg.train.effective_batch_size} samples each")
     errors: list[tuple[str, BaseException]] = []
     with ProcessPoolExecutor(max_workers=len(todo), mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = {pool.submit(_train_worker, cfg, v, world, sap_folder, tokenizer, cache, retrain, threads): v
+        futures = {pool.submit(_train_worker, cfg, v, world, sap_folder, tokenizer, cache, retrain): v
                    for v in todo}
         pending = set(futures)
         while pending:

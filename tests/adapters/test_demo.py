@@ -87,6 +87,50 @@ def test_train_cache_key_follows_what_changes_the_weights():
     assert key == train_key(load_demo_config(None, ["train.parallel=false"]), "tagavlm", _World(), tok)
 
 
+def test_training_threads_are_a_field_of_the_cache_key():
+    base = DemoConfig()
+    assert base.train.threads == 1
+    tok = Path("tok/0123")
+    assert train_key(base, "tagavlm", _World(), tok) != train_key(
+        load_demo_config(None, ["train.threads=2"]), "tagavlm", _World(), tok)
+    with pytest.raises(ConfigError, match="train.threads"):
+        load_demo_config(None, ["train.threads=0"])
+
+
+def test_the_weights_do_not_depend_on_parallel_training_or_the_callers_threads(tmp_path, monkeypatch):
+    """Bit-reproducibility: in parallel (one spawned process per variant) or in turn inside a process
+    whose torch runs 2 threads, the checkpoints are the same bytes; a different ``train.threads``
+    changes them (the reason the count is fixed instead of following the cores)."""
+    import torch
+
+    import harness_adapters.demo.pipeline as demo
+
+    monkeypatch.setattr(demo, "usable_cores", lambda: 2)
+    cache = tmp_path / "cache"
+
+    def weights(*overrides: str) -> dict[str, bytes]:
+        cfg = load_demo_config(None, [*REDUCED, "train.max_steps=3", *overrides], cache_dir=cache)
+        world = demo.ensure_world_cached(cfg, cache)
+        sap, _ = demo.ensure_sap_samples(world, cache)
+        tokenizer, _ = demo.ensure_tokenizer(cfg, world, sap, cache)
+        trained = train_variants(cfg, list(MODEL_VARIANTS), world, sap, tokenizer, cache, retrain=True,
+                                 log=lambda message: None, poll_s=0.5)
+        return {v: (final / "model.safetensors").read_bytes() for v, (final, _, _) in trained.items()}
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        parallel = weights("train.parallel=true")
+        in_turn = weights("train.parallel=false")
+        assert torch.get_num_threads() == 2  # restored after training
+        two_threads = weights("train.parallel=false", "train.threads=2")
+    finally:
+        torch.set_num_threads(previous)
+    for variant in MODEL_VARIANTS:
+        assert parallel[variant] == in_turn[variant], variant
+        assert two_threads[variant] != in_turn[variant], variant
+
+
 def test_pick_episodes_mixes_successes_failures_and_backtracking(tmp_path):
     lines = [
         {"instr_id": "1_0", "trajectory": [["a"], ["b"]], "metrics": {"success": 1.0}},
