@@ -64,6 +64,8 @@ RESAMPLE_CHUNK = 2_000
 """Bootstrap resamples drawn per block (bounds memory at ``chunk x paths`` floats)."""
 MISSING_SHOWN = 5
 """Missing episode ids named in a refusal (then "...")."""
+P_VALUE_FLOOR = 1e-300
+"""Below this a p-value is printed as ``<1e-300`` (the chi-square tail underflows to 0 near 1e-308)."""
 OUTPUT_FILES = {"json": "compare.json", "markdown": "compare.md", "png": "compare.png"}
 
 
@@ -476,6 +478,11 @@ def _markdown(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     return "\n".join([fmt(header), rule, *(fmt(r) for r in rows)])
 
 
+def _p_text(p_value: float) -> str:
+    """A p-value to 3 significant digits; one that underflows double precision is shown as a bound."""
+    return f"<{P_VALUE_FLOOR:.0e}" if p_value < P_VALUE_FLOOR else f"{p_value:.3g}"
+
+
 def split_markdown(result: SplitComparison) -> str:
     """The split's metrics table and its paired-statistics table, as Markdown."""
     columns = [c for c, _ in TABLE_COLUMNS]
@@ -487,7 +494,7 @@ def split_markdown(result: SplitComparison) -> str:
         lines += ["", "With --intersect, left out: " + ", ".join(f"{a} {n}" for a, n in result.dropped.items())]
     if result.paired:
         stats = [[a, iv["SR"].text(), iv["SPL"].text(), f"{result.mcnemar[a].b}/{result.mcnemar[a].c}",
-                  f"{result.mcnemar[a].p_value:.3g}", result.mcnemar[a].test]
+                  _p_text(result.mcnemar[a].p_value), result.mcnemar[a].test]
                  for a, iv in result.paired.items()]
         lines += ["", f"Difference from {result.reference} (x100, paired bootstrap {CONFIDENCE:.0%} interval over "
                   "paths); McNemar on SR (b = only the reference succeeded, c = only the agent):", "",

@@ -14,6 +14,7 @@ from harness_adapters.analysis.compare import (
     MCNEMAR_EXACT_BELOW,
     OUTPUT_FILES,
     AgentResults,
+    _p_text,
     bootstrap_draws,
     compare,
     detect_kind,
@@ -83,6 +84,8 @@ def test_mcnemar_exact_and_chi_square():
     # chi2 = 19^2 / 40 with 1 d.o.f.: P(chi2 > x) = P(|Z| > sqrt(x)) for a standard normal Z.
     assert big.p_value == pytest.approx(2 * (1 - NormalDist().cdf(math.sqrt(19 ** 2 / 40))), rel=1e-9)
     assert mcnemar([1, 0], [1, 0]).p_value == 1.0
+    huge = mcnemar([0] * 2000, [1] * 2000)  # the chi-square tail underflows: printed as a bound, not "0"
+    assert huge.p_value == 0.0 and _p_text(huge.p_value) == "<1e-300" and _p_text(0.0123456) == "0.0123"
 
 
 # --------------------------------------------------------------------------- inputs and the command
