@@ -13,8 +13,10 @@ On a machine with no Matterport data and no GPU it shows the whole system workin
    the same time, one process each (:func:`train_variants`);
 5. **eval**: both models and the ``random`` / ``stop`` / ``shortest`` baselines on synthetic
    ``val_unseen`` through the built-in harness (:func:`harness_adapters.builtin.evaluate.run_evaluation`);
-6. **report**: one table (printed), ``metrics.json``, ``table.md``, a bar chart, top-down maps of a
-   few episodes and ``report.html`` (:mod:`harness_adapters.analysis.report`, :mod:`harness_adapters.analysis.plotting`).
+6. **report**: one table (printed; each agent's SR and SPL with the paired bootstrap 95% interval
+   of its difference from ``random``, :mod:`harness_adapters.analysis.compare`), ``metrics.json``,
+   ``table.md``, a bar chart, top-down maps of a few episodes and ``report.html``
+   (:mod:`harness_adapters.analysis.report`, :mod:`harness_adapters.analysis.plotting`).
 
 Every expensive product is cached under the cache folder (``--cache``, ``$TAGAVLM_CACHE`` or
 ``.cache/demo``) in a sub-folder named by the hash of everything that determines it, so a second
@@ -25,6 +27,7 @@ run with the same config only evaluates, and a changed field retrains exactly wh
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -34,13 +37,12 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
-
-from tagavlm_plugin.config_utils import ConfigError, apply_overrides, from_dict, read_yaml, to_dict
-from tagavlm_plugin.prompt import PromptConfig
+from typing import Any, Callable, Iterator
 
 from harness_adapters.synthetic.render import RenderConfig
 from harness_adapters.synthetic.world import WorldConfig
+from tagavlm_plugin.config_utils import ConfigError, apply_overrides, from_dict, read_yaml, to_dict
+from tagavlm_plugin.prompt import PromptConfig
 
 DEFAULT_DEMO_CONFIG = Path("eval_configs/demo.yaml")
 """The shipped demo preset; its values equal the defaults of :class:`DemoConfig`."""
@@ -63,6 +65,8 @@ and the node markup then become a few tokens each); instructions are all added."
 MAX_RENDER_WORKERS = 4
 """Processes that render the world's houses (one per core up to this); every house is a function of
 ``(seed, index)``, so the images are the same bytes for any count."""
+PAIRED_REFERENCE = "random"
+"""The table's interval columns give each agent's SR / SPL difference from this baseline."""
 ALL_TRAINABLE = ["vision_tower", "projector", "image_newline", "llm", "star"]
 """Nothing is pretrained in the demo, so every part is trained (the paper freezes SigLIP)."""
 
@@ -115,15 +119,22 @@ class DemoTrainSection:
     seed: int = 0
     num_workers: int = 1
     """Background threads that collate the next step while the model trains."""
+    threads: int = 1
+    """Torch threads of each variant's training, in parallel or in turn, whatever the machine's cores.
+    The thread count changes float rounding, hence the checkpoint's bytes and the table: fixed here
+    (and part of the cache key), the weights no longer depend on the core count or on ``parallel``.
+    One is also the fast choice for the tiny model (see ``parallel``)."""
     parallel: bool = True
-    """Train the model variants at the same time, one process each with an equal share of the cores
-    (on 2 cores 1.18x the steps per second of training them in turn with both cores each,
-    ``benchmarks/demo_training.py``: the tiny model uses one core better than two). Off, or with
-    one core, they train in turn."""
+    """Train the model variants at the same time, one process each (on 2 cores 1.18x the steps per
+    second of training them in turn with both cores each, ``benchmarks/demo_training.py``: the tiny
+    model uses one core better than two). Off, or with fewer cores than variants, they train in turn
+    (with ``threads`` threads either way, so the weights are the same)."""
 
     def __post_init__(self) -> None:
         if self.max_steps < 1:
             raise ConfigError(f"train.max_steps: must be >= 1, got {self.max_steps}")
+        if self.threads < 1:
+            raise ConfigError(f"train.threads: must be >= 1, got {self.threads}")
         if not self.lr > 0:
             raise ConfigError(f"train.lr: must be > 0, got {self.lr}")
         if self.effective_batch_size % self.per_device_batch_size:
@@ -337,7 +348,13 @@ def train_config(cfg: DemoConfig, variant: str, world: Any, sap_folder: Path, to
                  output_dir: Path) -> Any:
     """The :class:`~tagavlm_plugin.training.config.TrainConfig` of one model variant."""
     from tagavlm_plugin.training.config import (
-        BatchSection, CheckpointSection, DataSection, LoggingSection, ModelSection, OptimSection, TrainConfig,
+        BatchSection,
+        CheckpointSection,
+        DataSection,
+        LoggingSection,
+        ModelSection,
+        OptimSection,
+        TrainConfig,
     )
 
     if variant not in MODEL_VARIANTS:
@@ -390,13 +407,27 @@ def ensure_trained(cfg: DemoConfig, variant: str, world: Any, sap_folder: Path, 
         config = dataclasses.replace(config, logging=dataclasses.replace(config.logging, progress_bar=False))
     recipe = SapRecipe(config)
     started = time.perf_counter()
-    try:
-        recipe.setup()
-        recipe.train()
-    finally:
-        recipe.cleanup()
+    with torch_threads(cfg.train.threads):
+        try:
+            recipe.setup()
+            recipe.train()
+        finally:
+            recipe.cleanup()
     _mark_done(run_dir, {"seconds": time.perf_counter() - started, "steps": cfg.train.max_steps})
     return final, False
+
+
+@contextlib.contextmanager
+def torch_threads(count: int) -> Iterator[None]:
+    """Run the block with ``count`` torch intra-op threads, then restore the previous count."""
+    import torch
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
 
 
 def usable_cores() -> int:
@@ -408,11 +439,8 @@ def usable_cores() -> int:
 
 
 def _train_worker(cfg: DemoConfig, variant: str, world: Any, sap_folder: Path, tokenizer: Path, cache: Path,
-                  retrain: bool, threads: int) -> tuple[Path, float]:
+                  retrain: bool) -> tuple[Path, float]:
     """One variant's training in a child process of :func:`train_variants`: (checkpoint, seconds)."""
-    import torch
-
-    torch.set_num_threads(threads)
     started = time.perf_counter()
     final, _ = ensure_trained(cfg, variant, world, sap_folder, tokenizer, cache, retrain, progress_bar=False)
     return final, time.perf_counter() - started
@@ -438,8 +466,8 @@ def train_variants(cfg: DemoConfig, variants: list[str], world: Any, sap_folder:
                    poll_s: float = 15.0) -> dict[str, tuple[Path, bool, float]]:
     """Train (or reuse) every variant: ``variant -> (checkpoint, was_cached, seconds)``.
 
-    With ``cfg.train.parallel``, two or more variants to train and at least two cores, each trains
-    in its own process (``spawn``) with ``cores // variants`` threads, and progress is logged every
+    With ``cfg.train.parallel``, two or more variants to train and at least as many cores, each trains
+    in its own process (``spawn``), and progress is logged every
     ``poll_s`` seconds from the runs' metrics logs. A variant that fails does not stop the others:
     they finish and are cached, then a RuntimeError names every failed variant and its error.
     """
@@ -456,7 +484,7 @@ def train_variants(cfg: DemoConfig, variants: list[str], world: Any, sap_folder:
         else:
             todo.append(variant)
     cores = usable_cores()
-    if not cfg.train.parallel or len(todo) < 2 or cores < 2:
+    if not cfg.train.parallel or len(todo) < 2 or cores < len(todo):
         for variant in todo:
             log(f"train: {variant}, {cfg.train.max_steps} steps of {cfg.train.effective_batch_size} samples")
             started = time.perf_counter()
@@ -467,12 +495,12 @@ def train_variants(cfg: DemoConfig, variants: list[str], world: Any, sap_folder:
     import multiprocessing
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
-    threads = max(1, cores // len(todo))
+    threads = cfg.train.threads
     log(f"train: {', '.join(todo)} at the same time ({len(todo)} processes x {threads} thread"
         f"{'s' if threads > 1 else ''}), {cfg.train.max_steps} steps of {cfg.train.effective_batch_size} samples each")
     errors: list[tuple[str, BaseException]] = []
     with ProcessPoolExecutor(max_workers=len(todo), mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = {pool.submit(_train_worker, cfg, v, world, sap_folder, tokenizer, cache, retrain, threads): v
+        futures = {pool.submit(_train_worker, cfg, v, world, sap_folder, tokenizer, cache, retrain): v
                    for v in todo}
         pending = set(futures)
         while pending:
@@ -551,12 +579,30 @@ def pick_episodes(results_path: Path, count: int) -> list[str]:
     return chosen
 
 
+def paired_against_reference(runs: Path, agents: list[str], reference: str = PAIRED_REFERENCE) -> Any:
+    """Each agent's SR / SPL difference from ``reference`` with its paired bootstrap 95% interval over
+    paths (:func:`harness_adapters.analysis.compare.compare_split` on the runs' ``results.jsonl``), or
+    ``None`` when ``reference`` was not evaluated."""
+    from harness_adapters.analysis.compare import compare_split, load_results
+
+    if reference not in agents:
+        return None
+    return compare_split([load_results(runs / agent, name=agent) for agent in agents], reference)
+
+
+def interval_cells(paired: Any) -> dict[str, dict[str, str]]:
+    """``agent -> column -> "+12.10 [+8.02, +16.31]"`` for the report's interval columns."""
+    if paired is None:
+        return {}
+    return {agent: {column: iv.text() for column, iv in ivs.items()} for agent, ivs in paired.paired.items()}
+
+
 def write_demo_report(cfg: DemoConfig, world: Any, metrics: dict[str, dict[str, Any]], runs: Path,
-                      extra: dict[str, Any]) -> Any:
+                      extra: dict[str, Any], paired: Any = None) -> Any:
     """The report folder from the evaluation runs (episode maps of the full model)."""
-    from harness_adapters.builtin.evaluate import RESULTS_FILE
     from harness_adapters.analysis.plotting import plot_results
     from harness_adapters.analysis.report import REPORT_FILES, write_report
+    from harness_adapters.builtin.evaluate import RESULTS_FILE
 
     folder = Path(cfg.output_dir) / "report"
     episodes_dir = folder / REPORT_FILES["episodes"]
@@ -572,8 +618,12 @@ def write_demo_report(cfg: DemoConfig, world: Any, metrics: dict[str, dict[str, 
         f"{len(world.scans[EVAL_SPLIT])} unseen evaluation houses, {metrics[shown]['episodes']} "
         f"{EVAL_SPLIT} episodes. Rates x100, lengths in metres.",
     ]
+    if paired is not None:
+        notes.append(f"Δ columns: difference from {paired.reference} on the same episodes with a paired bootstrap "
+                     f"95% interval that resamples paths (a path's instructions are not independent).")
     return write_report(folder, metrics, list(zip(pngs, captions)), title="TagaVLM demo: synthetic val_unseen",
-                        notes=notes, extra=extra)
+                        notes=notes, extra=extra, intervals=interval_cells(paired),
+                        reference=paired.reference if paired is not None else None)
 
 
 def run_demo(cfg: DemoConfig, retrain: bool = False, log: Log = _stderr_log) -> DemoResult:
@@ -634,17 +684,20 @@ def _run_demo(cfg: DemoConfig, retrain: bool, log: Log) -> DemoResult:
         timings[name] = time.perf_counter() - t0
 
     name, t0 = phase("report", f"report: {Path(cfg.output_dir) / 'report'}")
+    paired = paired_against_reference(runs, list(metrics))
     extra = {"config": to_dict(cfg), "world_fingerprint": world.fingerprint, "timings_s": timings,
-             "cached": cached, "checkpoints": {k: str(v) for k, v in checkpoints.items()}}
-    report = write_demo_report(cfg, world, metrics, runs, extra)
+             "cached": cached, "checkpoints": {k: str(v) for k, v in checkpoints.items()},
+             "paired": paired.to_dict() if paired is not None else None}
+    report = write_demo_report(cfg, world, metrics, runs, extra, paired)
     timings[name] = time.perf_counter() - t0
-    table = markdown_table({agent: table_row(m, source=f"metrics of {agent}") for agent, m in metrics.items()})
+    table = markdown_table({agent: table_row(m, source=f"metrics of {agent}") for agent, m in metrics.items()},
+                           intervals=interval_cells(paired), reference=PAIRED_REFERENCE)
     return DemoResult(metrics=metrics, table_markdown=table, report=report, timings=timings, cached=cached,
                       checkpoints=checkpoints)
 
 
 __all__ = [
     "DEFAULT_DEMO_CONFIG", "DemoConfig", "DemoEvalSection", "DemoModelSection", "DemoResult", "DemoTrainSection",
-    "ensure_trained", "load_demo_config", "pick_episodes", "run_demo", "train_config", "train_run_dir",
-    "train_variants", "usable_cores",
+    "ensure_trained", "load_demo_config", "paired_against_reference", "pick_episodes", "run_demo", "train_config",
+    "train_run_dir", "train_variants", "usable_cores",
 ]
