@@ -1,7 +1,8 @@
 """Drop-in agent for a DUET checkout: any :class:`~tagavlm_plugin.agent_api.NavAgent` (TagaVLM by
 default) behind DUET's agent contract (``../shared/docs/DESIGN.md`` §3, "DUET agent contract").
 
-Inside DUET's ``map_nav_src/r2r/main_nav.py`` one line changes (README "Inside DUET, inside MapGPT, and comparing runs")::
+Inside DUET's ``map_nav_src/r2r/main_nav.py`` one line changes (README "Inside DUET, inside MapGPT, and
+comparing runs")::
 
     from harness_adapters.duet import TagaVLMDuetAgent as GMapNavAgent   # was: from r2r.agent import GMapNavAgent
 

@@ -520,7 +520,8 @@ class TagaVLMAgent(NavAgent):
                 for start in range(0, len(keys), self.config.vision_batch_size):
                     chunk = keys[start:start + self.config.vision_batch_size]
                     images = [node_image(self.image_store, scan, spec) for scan, spec in chunk]
-                    pixels = self.processor.image_processor(images).to(self.device, dtype=self.model.dtype)  # (n, 3, S, S)
+                    # pixels: (n, 3, S, S)
+                    pixels = self.processor.image_processor(images).to(self.device, dtype=self.model.dtype)
                     if pooled:
                         encoded.append(self.model.encode_images(pixels))  # (n, T, H)
                     else:

@@ -152,7 +152,9 @@ def detect_format(path: str | Path) -> CheckpointFormat:
         return CheckpointFormat.TAGAVLM
     if model_type == HF_ONEVISION_MODEL_TYPE:
         return CheckpointFormat.HF_LLAVA_ONEVISION
-    if LLAVA_QWEN_ARCHITECTURE in architectures or (model_type in LLAVA_QWEN_MODEL_TYPES and "mm_vision_tower" in config):
+    if LLAVA_QWEN_ARCHITECTURE in architectures or (
+        model_type in LLAVA_QWEN_MODEL_TYPES and "mm_vision_tower" in config
+    ):
         return CheckpointFormat.LLAVA_QWEN
     raise CheckpointError(
         f"{Path(path) / CONFIG_FILE}: unknown checkpoint layout (model_type={model_type!r}, "
@@ -346,7 +348,9 @@ def config_from_llava_qwen(
     projector_type = config_dict.get("mm_projector_type", "mlp2x_gelu")
     select_feature = config_dict.get("mm_vision_select_feature", "patch")
     if select_feature != "patch":
-        raise CheckpointError(f"mm_vision_select_feature={select_feature!r}: only 'patch' (SigLIP, no CLS) is supported")
+        raise CheckpointError(
+            f"mm_vision_select_feature={select_feature!r}: only 'patch' (SigLIP, no CLS) is supported"
+        )
     fields: dict[str, Any] = {
         "projector_type": projector_type,
         "vision_feature_layer": int(config_dict.get("mm_vision_select_layer", -2)),
@@ -429,10 +433,14 @@ def config_from_hf_onevision(config_dict: dict[str, Any], **overrides: Any) -> T
     """``TagaVLMConfig`` of a transformers ``LlavaOnevisionForConditionalGeneration`` checkpoint."""
     strategy = config_dict.get("vision_feature_select_strategy", "full")
     if strategy != "full":
-        raise CheckpointError(f"vision_feature_select_strategy={strategy!r}: only 'full' (SigLIP has no CLS) is supported")
+        raise CheckpointError(
+            f"vision_feature_select_strategy={strategy!r}: only 'full' (SigLIP has no CLS) is supported"
+        )
     layer = config_dict.get("vision_feature_layer", -1)
     if not isinstance(layer, int):
-        raise CheckpointError(f"vision_feature_layer={layer!r}: a single layer is required (multi-layer features are not)")
+        raise CheckpointError(
+            f"vision_feature_layer={layer!r}: a single layer is required (multi-layer features are not)"
+        )
     text_dict = dict(config_dict.get("text_config") or {})
     vision_dict = dict(config_dict.get("vision_config") or {})
     if not text_dict or not vision_dict:

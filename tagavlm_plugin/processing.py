@@ -55,7 +55,9 @@ class TagaVLMImageProcessor:
         if self.image_size < 1:
             raise ValueError(f"TagaVLMImageProcessor.image_size={self.image_size}; expected >= 1")
         if len(self.mean) != 3 or len(self.std) != 3 or min(self.std) <= 0:
-            raise ValueError(f"TagaVLMImageProcessor mean/std must be 3 values with std > 0, got {self.mean}/{self.std}")
+            raise ValueError(
+                f"TagaVLMImageProcessor mean/std must be 3 values with std > 0, got {self.mean}/{self.std}"
+            )
 
     @property
     def fill_colour(self) -> tuple[int, int, int]:

@@ -9,9 +9,11 @@ instruction and a :class:`~tagavlm_plugin.topo_map.TopoMap` into a :class:`NavPr
   which is also column i of ``node_distances``), each with its prompt index and image spec;
 * ``valid_actions``: answer string -> target viewpoint (``None`` for stop).
 
-User-turn layout (``interleaved``, the paper's INP)::
+User-turn layout (``interleaved``, the paper's INP; one line, wrapped here at the ``;`` separators)::
 
-    <nav>{instruction}</nav>historical observation:{<node><idx>1</idx><image></node>...};current observation:{<node><idx>V</idx><image></node>};candidate observation:{<node><idx>V+1</idx><image></node>...}
+    <nav>{instruction}</nav>historical observation:{<node><idx>1</idx><image></node>...};
+    current observation:{<node><idx>V</idx><image></node>};
+    candidate observation:{<node><idx>V+1</idx><image></node>...}
 
 The braces are literal characters that delimit each list (an empty history is ``{}``), matching
 the structure the authors' checkpoint was trained on; the history lists the visited nodes other
@@ -365,7 +367,9 @@ def build_prompt(instruction: str, topo_map: TopoMap, config: PromptConfig | Non
 
     text = chatml(system, user)
     if text.count(IMAGE_PLACEHOLDER) != len(nodes):  # the image <-> node contract of the model
-        raise ValueError(f"build_prompt: {text.count(IMAGE_PLACEHOLDER)} {IMAGE_PLACEHOLDER!r} in the prompt for {len(nodes)} nodes")
+        raise ValueError(
+            f"build_prompt: {text.count(IMAGE_PLACEHOLDER)} {IMAGE_PLACEHOLDER!r} in the prompt for {len(nodes)} nodes"
+        )
     return NavPrompt(
         text=text,
         system=system,

@@ -100,9 +100,14 @@ class StarProjection(nn.Linear):
 
 def _decoder_layers(language_model: nn.Module) -> nn.ModuleList:
     """The decoder layers of a Qwen2-style model (``Qwen2Model.layers``), given the model or its LM head wrapper."""
-    for candidate in (language_model, getattr(language_model, "model", None), getattr(language_model, "language_model", None)):
+    wrapped = (getattr(language_model, "model", None), getattr(language_model, "language_model", None))
+    for candidate in (language_model, *wrapped):
         layers = getattr(candidate, "layers", None)
-        if isinstance(layers, nn.ModuleList) and len(layers) > 0 and all(hasattr(layer, "self_attn") for layer in layers):
+        if (
+            isinstance(layers, nn.ModuleList)
+            and len(layers) > 0
+            and all(hasattr(layer, "self_attn") for layer in layers)
+        ):
             return layers
     raise TypeError(
         f"{type(language_model).__name__} has no decoder layers with `self_attn` at `.layers`, `.model.layers` "
@@ -217,7 +222,11 @@ def _star_rows(
         raise ValueError(f"node_index must be (B={batch}, L_node), got shape {tuple(node_index.shape)}")
     if node_index.dtype.is_floating_point or node_index.dtype == torch.bool:
         raise ValueError(f"node_index must be an integer tensor, got dtype {node_index.dtype}")
-    if node_distances.ndim != 3 or node_distances.shape[0] != batch or node_distances.shape[1] != node_distances.shape[2]:
+    if (
+        node_distances.ndim != 3
+        or node_distances.shape[0] != batch
+        or node_distances.shape[1] != node_distances.shape[2]
+    ):
         raise ValueError(f"node_distances must be (B={batch}, K, K), got shape {tuple(node_distances.shape)}")
     if weight.shape[0] != num_heads:
         raise ValueError(f"{STAR_ATTR} has {weight.shape[0]} outputs but the attention has {num_heads} heads")
@@ -286,7 +295,8 @@ def _repeat_kv(states: torch.Tensor, groups: int) -> torch.Tensor:
     if groups == 1:
         return states
     batch, kv_heads, length, dim = states.shape
-    return states[:, :, None].expand(batch, kv_heads, groups, length, dim).reshape(batch, kv_heads * groups, length, dim)
+    expanded = states[:, :, None].expand(batch, kv_heads, groups, length, dim)
+    return expanded.reshape(batch, kv_heads * groups, length, dim)
 
 
 def _extend(base: torch.Tensor, extra: torch.Tensor | None, width: int) -> torch.Tensor:

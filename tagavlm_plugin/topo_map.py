@@ -111,7 +111,9 @@ class TopoMap:
         self._floyd = np.full((_INITIAL_CAPACITY, _INITIAL_CAPACITY), np.inf)  # (C, C) metres
 
     # ------------------------------------------------------------------ building the map
-    def update(self, viewpoint: str, position: Sequence[float] | np.ndarray, candidates: Sequence[CandidateObs]) -> None:
+    def update(
+        self, viewpoint: str, position: Sequence[float] | np.ndarray, candidates: Sequence[CandidateObs]
+    ) -> None:
         """The agent arrived at ``viewpoint`` (now current and visited) and observes ``candidates``.
 
         A candidate equal to ``viewpoint`` itself (MatterSim's ``navigableLocations[0]``) and
@@ -124,7 +126,9 @@ class TopoMap:
         here = self._positions[k]
         for cand in candidates:
             if not isinstance(cand, CandidateObs):
-                raise TypeError(f"TopoMap.update({viewpoint}): candidates must be CandidateObs, got {type(cand).__name__}")
+                raise TypeError(
+                    f"TopoMap.update({viewpoint}): candidates must be CandidateObs, got {type(cand).__name__}"
+                )
             if cand.viewpoint == viewpoint:
                 continue
             c = self._add_node(cand.viewpoint, _as_position(cand.position, f"CandidateObs({cand.viewpoint}).position"))
@@ -275,7 +279,9 @@ class TopoMap:
         """Metres from ``a`` to ``b`` through visited intermediates; ``math.inf`` when unreachable."""
         return float(self._dist[self._require(a), self._require(b)])
 
-    def distance_matrix(self, order: Sequence[str] | None = None, unreachable: float = UNREACHABLE_DISTANCE_M) -> np.ndarray:
+    def distance_matrix(
+        self, order: Sequence[str] | None = None, unreachable: float = UNREACHABLE_DISTANCE_M
+    ) -> np.ndarray:
         """(N, N) float64 metres between ``order`` (default :meth:`node_order`); 0 on the diagonal.
 
         Unreachable pairs get ``unreachable`` (default :data:`UNREACHABLE_DISTANCE_M`), never inf.
@@ -346,11 +352,17 @@ class TopoMap:
         """A JSON-able description of the graph state (distances are recomputed on load)."""
         return {
             "version": _FORMAT_VERSION,
-            "nodes": [{"viewpoint": vp, "position": [float(x) for x in pos]} for vp, pos in zip(self._ids, self._positions)],
+            "nodes": [
+                {"viewpoint": vp, "position": [float(x) for x in pos]} for vp, pos in zip(self._ids, self._positions)
+            ],
             "visit_order": list(self._visit_order),
             "current": self._current,
-            "edges": [[a, b, w] for a in self._ids for b, w in self._adjacency[a].items() if self._index[a] < self._index[b]],
-            "seen_from": {vp: [[src, idx] for src, idx in self._seen_from[vp].items()] for vp in self._ids if self._seen_from[vp]},
+            "edges": [
+                [a, b, w] for a in self._ids for b, w in self._adjacency[a].items() if self._index[a] < self._index[b]
+            ],
+            "seen_from": {
+                vp: [[src, idx] for src, idx in self._seen_from[vp].items()] for vp in self._ids if self._seen_from[vp]
+            },
         }
 
     @classmethod
@@ -362,7 +374,9 @@ class TopoMap:
             if key not in state:
                 raise ValueError(f"TopoMap.from_dict: missing key {key!r}")
         if state["version"] != _FORMAT_VERSION:
-            raise ValueError(f"TopoMap.from_dict: unsupported version {state['version']!r} (expected {_FORMAT_VERSION})")
+            raise ValueError(
+                f"TopoMap.from_dict: unsupported version {state['version']!r} (expected {_FORMAT_VERSION})"
+            )
         topo = cls()
         for i, node in enumerate(state["nodes"]):
             try:
@@ -415,4 +429,7 @@ class TopoMap:
         return topo
 
     def __repr__(self) -> str:
-        return f"TopoMap(current={self._current!r}, visited={len(self._visit_order)}, candidates={len(self.candidates)})"
+        return (
+            f"TopoMap(current={self._current!r}, visited={len(self._visit_order)}, "
+            f"candidates={len(self.candidates)})"
+        )

@@ -196,7 +196,9 @@ def test_sprel_sign_is_converted(tmp_path):
     tensors = llava_qwen_tensors(writer, with_star=True)
     for key in [k for k in tensors if k.endswith("sprel_linear.weight")]:
         tensors[key] = -tensors[key]  # written in OUR convention by mistake
-    model, _ = load_tagavlm(write_llava_qwen(writer, tmp_path / "wrong_sign", tensors=tensors), vision_overrides=TINY_VISION_HEADS)
+    model, _ = load_tagavlm(
+        write_llava_qwen(writer, tmp_path / "wrong_sign", tensors=tensors), vision_overrides=TINY_VISION_HEADS
+    )
     assert (logits(model) - logits(writer)).abs().max() > 1e-3
 
 
@@ -230,7 +232,9 @@ def test_checkpoint_holding_the_last_siglip_layer_drops_it(tmp_path, caplog):
         tensors[key.replace("encoder.layers.0.", f"encoder.layers.{last}.")] = torch.randn_like(tensors[key])
     folder = write_llava_qwen(writer, tmp_path / "full_tower", tensors=tensors)
     with caplog.at_level(logging.INFO, logger="tagavlm_plugin.checkpoints"):
-        model, _ = load_tagavlm(folder, vision_overrides=TINY_VISION_HEADS, full_vision_layers=writer.config.vision_config.num_hidden_layers)
+        model, _ = load_tagavlm(
+            folder, vision_overrides=TINY_VISION_HEADS, full_vision_layers=writer.config.vision_config.num_hidden_layers
+        )
     assert f"encoder.layers.{last}." in caplog.text and "never uses" in caplog.text
     assert (logits(model) - logits(writer)).abs().max() <= EXACT
 
@@ -303,7 +307,7 @@ def test_hf_llava_onevision_loads_to_the_stock_logits(tmp_path):
     assert tokenizer is None
     inputs = batch()
     tokens = model.config.tokens_per_image
-    rows, masks = [], []
+    rows = []
     for ids in inputs["input_ids"].tolist():
         row = [t for token in ids for t in ([IMG - 1] * tokens if token == IMG else [token])]
         rows.append(row)
@@ -340,7 +344,8 @@ def test_own_format_round_trip_sharded(tmp_path):
 def test_convert_llava_qwen_then_load_ours(tmp_path):
     writer = build()
     source = write_llava_qwen(writer, tmp_path / "src")
-    assert convert_checkpoint(source, tmp_path / "dst", vision_overrides=TINY_VISION_HEADS) is CheckpointFormat.LLAVA_QWEN
+    converted = convert_checkpoint(source, tmp_path / "dst", vision_overrides=TINY_VISION_HEADS)
+    assert converted is CheckpointFormat.LLAVA_QWEN
     assert detect_format(tmp_path / "dst") is CheckpointFormat.TAGAVLM
     model, tokenizer = load_tagavlm(tmp_path / "dst")
     assert tokenizer is not None

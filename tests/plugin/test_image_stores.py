@@ -107,7 +107,8 @@ def test_stitched_panorama_is_horizon_row_in_heading_order(tmp_path):
     pano = store.panorama(SCAN, VP)
     assert pano.size == (VIEW_W * VIEWS_PER_ROW, VIEW_H)
     for col in range(VIEWS_PER_ROW):
-        assert pano.getpixel((col * VIEW_W + VIEW_W // 2, VIEW_H // 2)) == view_colour(HORIZON_ROW * VIEWS_PER_ROW + col)
+        centre = (col * VIEW_W + VIEW_W // 2, VIEW_H // 2)
+        assert pano.getpixel(centre) == view_colour(HORIZON_ROW * VIEWS_PER_ROW + col)
     # view-only stores stitch on their own too
     assert np.array_equal(np.asarray(ViewFolderStore(tmp_path, ext="png").panorama(SCAN, VP)), np.asarray(pano))
 

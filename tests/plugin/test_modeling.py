@@ -242,8 +242,14 @@ def test_zero_and_normal_star_init():
 @pytest.mark.parametrize(
     "kwargs, message",
     [
-        ({"input_ids": torch.tensor([[5, IMG, 6, IMG]]), "pixel_values": torch.randn(1, 3, 56, 56)}, "2 image placeholders.*1 images"),
-        ({"input_ids": torch.tensor([[5, IMG, 6]]), "pixel_values": torch.randn(2, 3, 56, 56)}, "1 image placeholders.*2 images"),
+        (
+            {"input_ids": torch.tensor([[5, IMG, 6, IMG]]), "pixel_values": torch.randn(1, 3, 56, 56)},
+            "2 image placeholders.*1 images",
+        ),
+        (
+            {"input_ids": torch.tensor([[5, IMG, 6]]), "pixel_values": torch.randn(2, 3, 56, 56)},
+            "1 image placeholders.*2 images",
+        ),
         ({"input_ids": torch.tensor([[5, IMG, 6]])}, "neither pixel_values nor image_features"),
         (
             {

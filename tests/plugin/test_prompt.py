@@ -55,7 +55,13 @@ def _check_golden(name: str, actual: str) -> None:
 def _describe(prompt: NavPrompt) -> dict:
     return {
         "nodes": [
-            {"index": n.index, "viewpoint": n.viewpoint, "kind": n.kind, "image": n.image.kind, "views": [list(v) for v in n.image.views]}
+            {
+                "index": n.index,
+                "viewpoint": n.viewpoint,
+                "kind": n.kind,
+                "image": n.image.kind,
+                "views": [list(v) for v in n.image.views],
+            }
             for n in prompt.nodes
         ],
         "valid_actions": prompt.valid_actions,
@@ -123,7 +129,10 @@ def test_sections_and_kinds_after_backtrack(maps: list[TopoMap]) -> None:
     assert ";current observation:{<node><idx>3</idx><image></node>};" in prompt.user
     assert build_prompt(INSTRUCTION, maps[0]).user.count("historical observation:{};") == 1
     # Instruction whitespace is normalised to one line.
-    assert "<nav>Walk past the sofa to the end of the hall, then turn back and wait by the front door.</nav>" in prompt.user
+    assert (
+        "<nav>Walk past the sofa to the end of the hall, then turn back and wait by the front door.</nav>"
+        in prompt.user
+    )
 
 
 def test_node_images(maps: list[TopoMap]) -> None:
@@ -223,7 +232,8 @@ def test_prompt_config_validation_names_the_field() -> None:
         PromptConfig(system_prompt="look at <image>")
     with pytest.raises(ConfigError, match="layout"):
         from_dict(PromptConfig, {"layout": "sideways"}, "tagavlm.prompt")
-    assert from_dict(PromptConfig, {"layout": "images_first", "text_map": True}) == PromptConfig("images_first", text_map=True)
+    parsed = from_dict(PromptConfig, {"layout": "images_first", "text_map": True})
+    assert parsed == PromptConfig("images_first", text_map=True)
 
 
 def test_system_prompt_override_and_bad_inputs(maps: list[TopoMap]) -> None:

@@ -155,7 +155,9 @@ def test_sanitize_distances_is_finite_capped_and_zero_on_diagonal() -> None:
     raw = torch.tensor([[[3.0, math.inf, -2.0], [math.nan, 0.0, 5e6], [1.0, 2.0, 0.0]]], dtype=torch.float16)
     clean = sanitize_distances(raw)
     assert clean.dtype == torch.float32
-    expected = torch.tensor([[[0.0, MAX_NODE_DISTANCE_M, 0.0], [MAX_NODE_DISTANCE_M, 0.0, MAX_NODE_DISTANCE_M], [1.0, 2.0, 0.0]]])
+    expected = torch.tensor(
+        [[[0.0, MAX_NODE_DISTANCE_M, 0.0], [MAX_NODE_DISTANCE_M, 0.0, MAX_NODE_DISTANCE_M], [1.0, 2.0, 0.0]]]
+    )
     assert torch.equal(clean, expected)
     assert torch.isinf(raw).any()  # the caller's tensor is not modified
 
@@ -266,9 +268,18 @@ def greedy_decode(model: Qwen2ForCausalLM, batch: dict[str, torch.Tensor], steps
         position_ids = (attention_mask.cumsum(-1) - 1).clamp(min=0)
         if use_cache:
             position_ids = position_ids[:, -step_ids.shape[1] :]
-            output = model(input_ids=step_ids, attention_mask=attention_mask, position_ids=position_ids, cache=cache, use_cache=True, **star)
+            output = model(
+                input_ids=step_ids,
+                attention_mask=attention_mask,
+                position_ids=position_ids,
+                cache=cache,
+                use_cache=True,
+                **star,
+            )
         else:
-            output = model(input_ids=input_ids, attention_mask=attention_mask, position_ids=position_ids, use_cache=False, **star)
+            output = model(
+                input_ids=input_ids, attention_mask=attention_mask, position_ids=position_ids, use_cache=False, **star
+            )
         token = output.logits[:, -1].argmax(-1, keepdim=True)  # (B, 1)
         new_tokens.append(token)
         input_ids = torch.cat([input_ids, token], dim=1)
@@ -406,9 +417,13 @@ def test_bad_star_inputs_raise_named_errors() -> None:
     module = _Attention(4, 2)
     query, key, value, node_index, distances = _random_inputs(2, 4, 2, 6, 6)
     with pytest.raises(ValueError, match="node_index values"):
-        star_sdpa_attention_forward(module, query, key, value, None, node_index=node_index + NUM_NODES, node_distances=distances)
+        star_sdpa_attention_forward(
+            module, query, key, value, None, node_index=node_index + NUM_NODES, node_distances=distances
+        )
     with pytest.raises(ValueError, match="node_distances must be"):
-        star_sdpa_attention_forward(module, query, key, value, None, node_index=node_index, node_distances=distances[:, :2])
+        star_sdpa_attention_forward(
+            module, query, key, value, None, node_index=node_index, node_distances=distances[:, :2]
+        )
     with pytest.raises(ValueError, match="node_index covers"):
         long_index = torch.zeros(2, 7, dtype=torch.long)
         star_sdpa_attention_forward(module, query, key, value, None, node_index=long_index, node_distances=distances)

@@ -75,7 +75,10 @@ def test_qwen2_known_public_encodings(qwen) -> None:
     assert qwen.encode(ISSUE_519_TEXT) == ISSUE_519_IDS
     assert qwen.encode("Hello world") == [9707, 1879]
     chat = qwen.apply_chat_template([{"role": "user", "content": "Hi"}], add_generation_prompt=True, tokenize=False)
-    assert chat == "<|im_start|>system\nYou are a helpful assistant.<|im_end|>\n<|im_start|>user\nHi<|im_end|>\n<|im_start|>assistant\n"
+    assert chat == (
+        "<|im_start|>system\nYou are a helpful assistant.<|im_end|>\n"
+        "<|im_start|>user\nHi<|im_end|>\n<|im_start|>assistant\n"
+    )
     assert qwen.encode("<|im_start|>system\nYou are a helpful assistant.<|im_end|>\n") == [
         151644, 8948, 198, 2610, 525, 264, 10950, 17847, 13, 151645, 198,
     ]

@@ -79,7 +79,9 @@ def observe(topo: TopoMap, graph: nx.Graph, vp: str) -> None:
     topo.update(vp, graph.nodes[vp]["position"], cands)
 
 
-def random_walk(graph: nx.Graph, rng: random.Random, steps: int, teleport_prob: float = 0.0) -> tuple[TopoMap, list[str]]:
+def random_walk(
+    graph: nx.Graph, rng: random.Random, steps: int, teleport_prob: float = 0.0
+) -> tuple[TopoMap, list[str]]:
     """Walk forward to candidates, backtrack to visited nodes (global actions), or teleport."""
     topo = TopoMap()
     nodes = sorted(graph.nodes)
@@ -219,7 +221,11 @@ def _line_episode() -> TopoMap:
     pos = {"a": (0, 0, 0), "b": (2, 0, 0), "c": (4, 0, 0), "d": (1, 2, 0)}
     topo = TopoMap()
     topo.update("a", pos["a"], [CandidateObs("b", pos["b"], 15), CandidateObs("d", pos["d"], 13)])
-    topo.update("b", pos["b"], [CandidateObs("a", pos["a"], 21), CandidateObs("c", pos["c"], 15), CandidateObs("d", pos["d"], 23)])
+    topo.update(
+        "b",
+        pos["b"],
+        [CandidateObs("a", pos["a"], 21), CandidateObs("c", pos["c"], 15), CandidateObs("d", pos["d"], 23)],
+    )
     topo.update("c", pos["c"], [CandidateObs("b", pos["b"], 21)])
     topo.update("a", pos["a"], [CandidateObs("b", pos["b"], 15), CandidateObs("d", pos["d"], 13)])
     return topo
