@@ -61,8 +61,12 @@ def main(argv: list[str] | None = None) -> int:
         tokenizer, _ = ensure_tokenizer(cfg, world, sap, cache)
         rows: dict[str, list[float]] = {"one after the other": [], "at the same time": []}
         for _ in range(args.repeats):
-            for mode, parallel in (("one after the other", False), ("at the same time", True)):
-                run_cfg = load_demo_config(None, [*base, f"train.parallel={str(parallel).lower()}"], cache_dir=cache)
+            # train.threads (the demo's default: 1, for weights independent of the machine) is set per mode
+            # so the comparison stays the one that matters for speed: every core in turn vs. cores // 2 each.
+            modes = (("one after the other", False, cores), ("at the same time", True, max(1, cores // 2)))
+            for mode, parallel, threads in modes:
+                run_cfg = load_demo_config(None, [*base, f"train.parallel={str(parallel).lower()}",
+                                                  f"train.threads={threads}"], cache_dir=cache)
                 torch.set_num_threads(cores)
                 started = time.perf_counter()
                 train_variants(run_cfg, list(MODEL_VARIANTS), world, sap, tokenizer, cache, retrain=True,
