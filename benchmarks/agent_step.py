@@ -104,7 +104,8 @@ class Row:
         return statistics.median(self.latencies_ms)
 
 
-def _lower_stop(model: TagaVLMForConditionalGeneration, tokenizer) -> torch.utils.hooks.RemovableHandle:
+def lower_stop(model: TagaVLMForConditionalGeneration, tokenizer) -> torch.utils.hooks.RemovableHandle:
+    """Lower stop's first distinguishing logit by ``STOP_PENALTY`` (also used by ``gpu_check.py``'s agent section)."""
     stop_ids = tokenizer.encode(STOP_ANSWER, add_special_tokens=False)
     node_ids = tokenizer.encode("<node>", add_special_tokens=False)
     token = next(a for a, b in zip(stop_ids, node_ids) if a != b)
@@ -169,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
                                                  "max_decisions": args.steps, **options})
             return TagaVLMAgent(cfg, model, tokenizer, store)
 
-        handle = _lower_stop(model, tokenizer)
+        handle = lower_stop(model, tokenizer)
         recorder = _Recorder(agent())
         env = R2RBatchEnv(world.root, "val_unseen", batch_size=1)
         run_episodes(env, recorder, items, max_decisions=args.steps)

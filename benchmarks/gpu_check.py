@@ -103,8 +103,6 @@ DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
 MIB = 2**20
 REASON_CHARS = 300
 """Longest refusal reason kept per SDPA backend."""
-STOP_PENALTY = 40.0
-"""Logit removed from stop's first distinguishing token in the agent section, so episodes go on."""
 SDPA_OPS = {
     "aten::_scaled_dot_product_flash_attention": "flash",
     "aten::_scaled_dot_product_flash_attention_for_cpu": "flash (cpu)",
@@ -448,20 +446,6 @@ class _LengthProbe:
 
 
 # --------------------------------------------------------------------------- agent
-def _lower_stop(model, tokenizer):
-    from tagavlm_plugin.prompt import STOP_ANSWER
-
-    stop_ids = tokenizer.encode(STOP_ANSWER, add_special_tokens=False)
-    node_ids = tokenizer.encode("<node>", add_special_tokens=False)
-    token = next(a for a, b in zip(stop_ids, node_ids) if a != b)
-
-    def hook(module, args, output):
-        output = output.clone()
-        output[..., token] -= STOP_PENALTY
-        return output
-
-    return model.lm_head.register_forward_hook(hook)
-
 
 def section_agent(scale: Scale, recorder: _Recorder, assets: dict) -> None:
     from transformers import AutoTokenizer
@@ -484,7 +468,9 @@ def section_agent(scale: Scale, recorder: _Recorder, assets: dict) -> None:
     parameters = sum(p.numel() for p in model.parameters())
     store = open_image_store(world.image_store_config(cache_size=4096))
     items = load_episodes(world.root, "val_unseen")
-    handle = _lower_stop(model, tokenizer)
+    from benchmarks.agent_step import lower_stop  # the same stop penalty as the CPU agent benchmark
+
+    handle = lower_stop(model, tokenizer)
     probe = _LengthProbe(model.model.language_model)
     for batch in scale.agent_batches:
         episodes = items[:batch]
