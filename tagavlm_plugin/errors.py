@@ -14,8 +14,8 @@ library (torch, numpy, PIL) without our code translating them stay bugs: they ne
 """
 from __future__ import annotations
 
+import dis
 import json
-import linecache
 import os
 from pathlib import Path
 from types import TracebackType
@@ -63,16 +63,26 @@ def _innermost(tb: TracebackType | None) -> TracebackType | None:
     return tb
 
 
+_RAISE = dis.opmap["RAISE_VARARGS"]
+"""The opcode of a ``raise`` statement (``raise X``, ``raise X from Y``, a bare ``raise``)."""
+
+
 def raised_deliberately(exc: BaseException) -> bool:
     """True when ``exc`` left a ``raise`` statement of our own packages (not a library, not a
-    failing expression such as ``d[key]`` in our code)."""
+    failing expression such as ``d[key]`` in our code).
+
+    Read from the bytecode, not the source: the innermost frame's last instruction (``tb_lasti``) is
+    ``RAISE_VARARGS`` exactly when a ``raise`` statement raised it, so this holds in installs without
+    source files (``.pyc`` only, zip imports) and whatever the line layout of the statement.
+    """
     tb = _innermost(exc.__traceback__)
     if tb is None:
         return False
-    filename = Path(tb.tb_frame.f_code.co_filename).resolve()
+    code = tb.tb_frame.f_code
+    filename = Path(code.co_filename).resolve()
     if not any(filename.is_relative_to(root) for root in _own_roots()):
         return False
-    return linecache.getline(str(filename), tb.tb_lineno).lstrip().startswith("raise ")
+    return 0 <= tb.tb_lasti < len(code.co_code) and code.co_code[tb.tb_lasti] == _RAISE
 
 
 def is_os_refusal(exc: BaseException) -> bool:

@@ -55,6 +55,26 @@ def test_deliberate_raise_in_our_code_is_a_user_error_but_a_library_error_is_not
     assert not is_user_error(_raised(lambda: {}["key"]))
 
 
+def test_deliberate_raise_is_read_from_the_bytecode_so_installs_without_sources_work():
+    """Code of our package whose source file is absent (a .pyc-only or zipped install): a `raise`
+    statement, single- or multi-line, bare or chained, is still deliberate; a failing lookup is not."""
+    source = (
+        "def single(): raise ValueError('bad --flag value')\n"
+        "def multi():\n    raise LookupError(\n        'no such scan'\n    )\n"
+        "def chained():\n    try:\n        {}['k']\n    except KeyError as exc:\n"
+        "        raise ValueError('bad key') from exc\n"
+        "def bare():\n    try:\n        raise TypeError('bad type')\n    except TypeError:\n        raise\n"
+        "def lookup(): return {}['missing']\n"
+        "def call(): return int('x')\n"
+    )
+    namespace: dict = {}
+    exec(compile(source, str(REPO / "tagavlm_plugin" / "_no_such_source.py"), "exec"), namespace)
+    for name in ("single", "multi", "chained", "bare"):
+        assert is_user_error(_raised(namespace[name])), name
+    for name in ("lookup", "call"):
+        assert not is_user_error(_raised(namespace[name])), name
+
+
 def test_os_refusal_for_a_named_file_is_a_user_error_naming_it(tmp_path):
     refusal = PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(tmp_path / "out"))
     assert is_user_error(refusal)
