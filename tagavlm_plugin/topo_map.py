@@ -102,6 +102,7 @@ class TopoMap:
         self._positions: list[np.ndarray] = []
         self._adjacency: dict[str, dict[str, float]] = {}  # observed edges, insertion order
         self._visit_order: list[str] = []  # first visit order
+        self._stands: list[str] = []  # every update's viewpoint, revisits included (FloydGraph's step order)
         self._visit_rank: dict[str, int] = {}
         self._current: str | None = None
         # node -> {from_viewpoint: view_index}; ordered by visit rank on read
@@ -143,6 +144,7 @@ class TopoMap:
             self._visit_rank[viewpoint] = len(self._visit_order)
             self._visit_order.append(viewpoint)
         self._current = viewpoint
+        self._stands.append(viewpoint)
         self._relax_through(viewpoint)
         self._floyd_step(k)
 
@@ -286,22 +288,21 @@ class TopoMap:
 
         Unreachable pairs get ``unreachable`` (default :data:`UNREACHABLE_DISTANCE_M`), never inf.
         """
-        if order is None:
-            order = self.node_order()
-        idx = np.array([self._require(vp) for vp in order], dtype=np.int64)  # (N,)
-        sub = self._dist[np.ix_(idx, idx)].copy()  # (N, N)
-        sub[~np.isfinite(sub)] = unreachable
-        np.fill_diagonal(sub, 0.0)
-        return sub
+        return self._submatrix(self._dist, order, unreachable)
 
     def floyd_distance_matrix(self, order: Sequence[str] | None = None) -> np.ndarray:
         """(N, N) float64 metres between ``order`` as DUET's ``FloydGraph.distance`` gives them: 0 on the
         diagonal, :data:`FLOYD_UNREACHABLE_M` for pairs it never connected (see the module docstring)."""
+        return self._submatrix(self._floyd, order, FLOYD_UNREACHABLE_M)
+
+    def _submatrix(self, table: np.ndarray, order: Sequence[str] | None, unreachable: float) -> np.ndarray:
+        """(N, N) copy of ``table`` between ``order`` (default :meth:`node_order`): non-finite entries read
+        ``unreachable``, the diagonal 0."""
         if order is None:
             order = self.node_order()
         idx = np.array([self._require(vp) for vp in order], dtype=np.int64)  # (N,)
-        sub = self._floyd[np.ix_(idx, idx)].copy()  # (N, N)
-        sub[~np.isfinite(sub)] = FLOYD_UNREACHABLE_M
+        sub = table[np.ix_(idx, idx)].copy()  # (N, N)
+        sub[~np.isfinite(sub)] = unreachable
         np.fill_diagonal(sub, 0.0)
         return sub
 
@@ -349,8 +350,12 @@ class TopoMap:
         return _copy.deepcopy(self)
 
     def to_dict(self) -> dict[str, Any]:
-        """A JSON-able description of the graph state (distances are recomputed on load)."""
-        return {
+        """A JSON-able description of the graph state (distances are recomputed on load).
+
+        ``stands`` (every update's viewpoint, in order) is written only when it differs from
+        ``visit_order``, i.e. when the walk revisited a node: the FloydGraph distances depend on it.
+        """
+        state = {
             "version": _FORMAT_VERSION,
             "nodes": [
                 {"viewpoint": vp, "position": [float(x) for x in pos]} for vp, pos in zip(self._ids, self._positions)
@@ -364,10 +369,19 @@ class TopoMap:
                 vp: [[src, idx] for src, idx in self._seen_from[vp].items()] for vp in self._ids if self._seen_from[vp]
             },
         }
+        if self._stands != self._visit_order:
+            state["stands"] = list(self._stands)
+        return state
 
     @classmethod
     def from_dict(cls, state: dict[str, Any]) -> "TopoMap":
-        """Rebuild a map from :meth:`to_dict` output; ValueError names a malformed key."""
+        """Rebuild a map from :meth:`to_dict` output; ValueError names a malformed key.
+
+        Both distance tables equal the original map's bit for bit: they are replayed stand by stand
+        (``stands``, else ``visit_order``; :meth:`_replay`). A snapshot written before ``stands``
+        existed that revisited a node lost its stand order: its exact distances are right up to
+        the summation order, its FloydGraph ones are approximate.
+        """
         if not isinstance(state, dict):
             raise ValueError(f"TopoMap.from_dict: expected a dict, got {type(state).__name__}")
         for key in ("version", "nodes", "visit_order", "current", "edges", "seen_from"):
@@ -406,27 +420,57 @@ class TopoMap:
         current = state["current"]
         if current is not None and current not in topo._visit_rank:
             raise ValueError(f"TopoMap.from_dict: current {current!r} is not in visit_order")
+        if "stands" in state:
+            stands = state["stands"]
+            known = isinstance(stands, list) and all(isinstance(vp, str) and vp in topo._visit_rank for vp in stands)
+            if not known or \
+                    list(dict.fromkeys(stands)) != topo._visit_order or (stands and current != stands[-1]):
+                raise ValueError("TopoMap.from_dict: stands must list visited viewpoints whose first "
+                                 "occurrences are visit_order and whose last is current")
+        else:  # no revisit recorded (or a snapshot older than `stands`: its last stand was at least at current)
+            stands = list(topo._visit_order)
+            if current is not None and stands and current != stands[-1]:
+                stands.append(current)
+        topo._replay(list(stands))
         topo._current = current
-        # Distances depend only on the final graph and the visited set: initialise with the edges,
-        # then one Floyd step per visited node (any order is exact once all edges are present).
-        n = len(topo._ids)
-        d = topo._dist[:n, :n]  # (K, K) view
-        for a, nbs in topo._adjacency.items():
-            for b, w in nbs.items():
-                d[topo._index[a], topo._index[b]] = w
-        for vp in topo._visit_order:
-            k = topo._index[vp]
-            np.minimum(d, d[:, k : k + 1] + d[k : k + 1, :], out=d)  # (K, K)
-        # FloydGraph's values depend on the order of updates, which the snapshot does not keep:
-        # replay the first visits in order, each adding its edges and then its Floyd step. Exact
-        # for walks without revisits whose edges were seen from both ends (SAP samples: ground-truth
-        # prefixes); the authors' profile, which reads these values, is an evaluation setting.
-        for vp in topo._visit_order:
-            k = topo._index[vp]
-            for nb, w in topo._adjacency[vp].items():
-                topo._floyd_edge(k, topo._index[nb], w)
-            topo._floyd_step(k)
         return topo
+
+    def _replay(self, stands: list[str]) -> None:
+        """Both distance tables as :meth:`update` built them, rebuilt by replaying ``stands`` in order.
+
+        Each stand adds the edges its viewpoint observed (``seen_from``; an edge no observation
+        explains, as in a hand-made snapshot, enters at its endpoints' first stand), then runs the
+        same row relaxation and Floyd steps as :meth:`update`, so both tables are bit-identical to the
+        live map's (a minimum over the same values does not depend on the neighbours' order).
+        """
+        first_stand: dict[str, int] = {}
+        for t, vp in enumerate(stands):
+            first_stand.setdefault(vp, t)
+        arrivals: dict[int, list[tuple[str, str, float]]] = {}
+        for a, nbs in self._adjacency.items():
+            for b, w in nbs.items():
+                if self._index[a] > self._index[b]:
+                    continue
+                observed = [first_stand[src] for src, dst in ((a, b), (b, a))
+                            if src in first_stand and src in self._seen_from[dst]]
+                fallback = [first_stand[vp] for vp in (a, b) if vp in first_stand]
+                when = min(observed or fallback or [len(stands)])
+                arrivals.setdefault(when, []).append((a, b, w))
+        final_adjacency = self._adjacency
+        self._adjacency = {vp: {} for vp in self._ids}
+        self._visit_order, self._visit_rank = [], {}  # visited status as it was at each stand
+        for t, vp in enumerate(stands):
+            for a, b, w in arrivals.get(t, []):
+                self._adjacency[a][b] = self._adjacency[b][a] = w
+                self._floyd_edge(self._index[a], self._index[b], w)
+            if vp not in self._visit_rank:
+                self._visit_rank[vp] = len(self._visit_order)
+                self._visit_order.append(vp)
+            self._current = vp
+            self._relax_through(vp)
+            self._floyd_step(self._index[vp])
+        self._adjacency = final_adjacency
+        self._stands = stands
 
     def __repr__(self) -> str:
         return (

@@ -177,6 +177,45 @@ def test_distances_match_networkx_on_random_graphs_with_backtracking_and_telepor
         check_against_reference(topo, graph, visits)
 
 
+@pytest.mark.parametrize("asymmetric", [False, True])
+def test_snapshot_round_trip_keeps_both_distance_tables_exactly(asymmetric: bool) -> None:
+    """to_dict -> JSON -> from_dict: the exact and the FloydGraph tables equal the live map's bit for bit,
+    on walks with backtracks, teleports and one-way visibility (FloydGraph depends on the stand order)."""
+    rng = random.Random(7)
+    revisits = differing = 0
+    for _ in range(SYNTHETIC_GRAPHS * 2):
+        graph = random_graph(rng, rng.randint(2, 30), asymmetric)
+        topo, visits = random_walk(graph, rng, rng.randint(1, 20), teleport_prob=0.15)
+        state = json.loads(json.dumps(topo.to_dict()))
+        rebuilt = TopoMap.from_dict(state)
+        order = topo.node_order()
+        assert rebuilt.node_order() == order
+        np.testing.assert_array_equal(rebuilt.floyd_distance_matrix(order), topo.floyd_distance_matrix(order))
+        np.testing.assert_array_equal(rebuilt.distance_matrix(order), topo.distance_matrix(order))
+        assert rebuilt.to_dict() == state
+        revisits += "stands" in state
+        differing += not np.array_equal(topo.floyd_distance_matrix(order), topo.distance_matrix(order))
+        if "stands" not in state:
+            assert len(set(visits)) == len(visits) and state["visit_order"] == visits
+    assert revisits >= 10 and (differing >= 3 or not asymmetric)  # the cases the replay order matters for
+
+
+def test_snapshot_without_stands_still_loads() -> None:
+    """Snapshots written before ``stands`` existed (SAP files) load; a revisit walk's last stand is its current."""
+    graph = random_graph(random.Random(3), 25)
+    topo, visits = random_walk(graph, random.Random(4), 30)
+    state = topo.to_dict()
+    assert state["stands"] == visits
+    del state["stands"]
+    rebuilt = TopoMap.from_dict(state)
+    assert rebuilt.current == topo.current and rebuilt.node_order() == topo.node_order()
+    # Exact distances up to the summation order (the stand order is lost); FloydGraph's are order-dependent.
+    np.testing.assert_allclose(rebuilt.distance_matrix(), topo.distance_matrix(), rtol=0, atol=1e-9)
+    bad = dict(topo.to_dict(), stands=visits[:-1] + [visits[0]] if visits[-1] != visits[0] else visits[1:])
+    with pytest.raises(ValueError, match="stands"):
+        TopoMap.from_dict(bad)
+
+
 def test_backtracking_walk_is_exercised() -> None:
     """Guard for the tests above: the walk generator really revisits nodes."""
     graph = random_graph(random.Random(3), 25)
