@@ -209,18 +209,23 @@ def cube_face_directions(face_size: int) -> np.ndarray:
 
 
 class CubeTexture:
-    """Six cube faces, each with one replicated texel around it (``ATLAS_PAD``), built once per viewpoint.
+    """Six square cube faces of one viewpoint, and the padded forms the two sampling paths read.
 
-    ``padded`` is ``(6, S+2, S+2, C)`` in the source dtype (uint8 images: what the numba kernel reads);
-    :attr:`atlas` is the torch path's face atlas ``(1, C, 6·(S+2), S+2)`` float32 on ``device``, made on
-    first use (a numba-only renderer never pays for it). Face ``k`` is strip face ``k`` (order
-    ``STRIP_TO_GL_TARGET``); channel order is whatever the source array had.
+    ``faces`` is ``(6, S, S, C)`` in the source dtype, strip face ``k`` first (order
+    ``STRIP_TO_GL_TARGET``); channel order is whatever the source array had. Both padded forms carry
+    one replicated texel around every face (``ATLAS_PAD``: edge replication is CLAMP_TO_EDGE) and are
+    made on first use, so each renderer pays only for its own: :attr:`padded` ``(6, S+2, S+2, C)``
+    numpy (what the numba kernel reads), :attr:`atlas` the torch path's ``(1, C, 6·(S+2), S+2)``
+    float32 atlas on ``device`` (on an accelerator the faces are uploaded as they are and padded there).
     """
 
-    def __init__(self, padded: np.ndarray, device: str | torch.device = "cpu") -> None:
-        self.padded = padded
-        self.face_size = int(padded.shape[1]) - 2 * ATLAS_PAD
+    def __init__(self, faces: np.ndarray, device: str | torch.device = "cpu") -> None:
+        if faces.ndim != 4 or faces.shape[0] != NUM_FACES or faces.shape[1] != faces.shape[2]:
+            raise ValueError(f"cube faces must be a ({NUM_FACES}, S, S, C) array, got {faces.shape}")
+        self.faces = faces
+        self.face_size = int(faces.shape[1])
         self._device = torch.device(device)
+        self._padded: np.ndarray | None = None
         self._atlas: torch.Tensor | None = None
 
     @classmethod
@@ -231,7 +236,7 @@ class CubeTexture:
         if strip.shape[1] != NUM_FACES * size:
             raise ValueError(f"skybox strip must be {NUM_FACES} square faces side by side, got {strip.shape[1]}x{size}")
         faces = strip.reshape(size, NUM_FACES, size, 3).transpose(1, 0, 2, 3)  # (6, S, S, 3)
-        return cls._from_face_stack(faces, device)
+        return cls(faces, device)
 
     @classmethod
     def from_faces(cls, faces: Sequence[np.ndarray], device: str | torch.device = "cpu") -> "CubeTexture":
@@ -251,12 +256,7 @@ class CubeTexture:
         for k, face in enumerate(arrays):
             if face.shape[:2] != (size, size):
                 raise ValueError(f"cube face {k} is {face.shape[1]}x{face.shape[0]}; all faces must be {size}x{size}")
-        return cls._from_face_stack(np.stack(arrays), device)
-
-    @classmethod
-    def _from_face_stack(cls, faces: np.ndarray, device: str | torch.device) -> "CubeTexture":
-        pad = ((0, 0), (ATLAS_PAD, ATLAS_PAD), (ATLAS_PAD, ATLAS_PAD), (0, 0))
-        return cls(np.pad(faces, pad, mode="edge"), device)  # (6, S+2, S+2, C), edge replication = CLAMP_TO_EDGE
+        return cls(np.stack(arrays), device)
 
     @property
     def device(self) -> torch.device:
@@ -264,16 +264,43 @@ class CubeTexture:
 
     @property
     def channels(self) -> int:
-        return int(self.padded.shape[-1])
+        return int(self.faces.shape[-1])
+
+    @property
+    def dtype(self) -> np.dtype:
+        return self.faces.dtype
+
+    @property
+    def padded(self) -> np.ndarray:
+        """``(6, S+2, S+2, C)`` contiguous, source dtype: every face with its edge texels replicated once."""
+        if self._padded is None:
+            pad = ((0, 0), (ATLAS_PAD, ATLAS_PAD), (ATLAS_PAD, ATLAS_PAD), (0, 0))
+            self._padded = np.pad(self.faces, pad, mode="edge")
+        return self._padded
 
     @property
     def atlas(self) -> torch.Tensor:
-        """The torch path's ``(1, C, 6·(S+2), S+2)`` float32 atlas (reordered in the source dtype, converted once)."""
+        """The torch path's ``(1, C, 6·(S+2), S+2)`` float32 atlas on ``device``, made once.
+
+        On CPU it is reordered from :attr:`padded` in the source dtype and converted; on an accelerator
+        the unpadded faces are uploaded and padded there (:func:`device_atlas`, the same values), so the
+        host does no per-viewpoint work beyond the copy.
+        """
         if self._atlas is None:
-            rows = np.ascontiguousarray(self.padded.transpose(3, 0, 1, 2)).reshape(
-                1, self.channels, -1, self.face_size + 2 * ATLAS_PAD)
-            self._atlas = torch.from_numpy(rows).to(self._device).float()
+            if self._device.type == "cpu":
+                rows = np.ascontiguousarray(self.padded.transpose(3, 0, 1, 2)).reshape(
+                    1, self.channels, -1, self.face_size + 2 * ATLAS_PAD)
+                self._atlas = torch.from_numpy(rows).float()
+            else:
+                self._atlas = device_atlas(self.faces, self._device)
         return self._atlas
+
+
+def device_atlas(faces: np.ndarray, device: str | torch.device) -> torch.Tensor:
+    """:attr:`CubeTexture.atlas` built on ``device``: faces ``(6, S, S, C)`` uploaded, converted, edge-padded."""
+    planes = torch.from_numpy(np.ascontiguousarray(faces)).to(device).permute(0, 3, 1, 2).contiguous().float()
+    padded = F.pad(planes, (ATLAS_PAD,) * 4, mode="replicate")  # (6, C, S+2, S+2)
+    return padded.permute(1, 0, 2, 3).reshape(1, faces.shape[-1], -1, faces.shape[1] + 2 * ATLAS_PAD).contiguous()
 
 
 def sample_cube(texture: CubeTexture, directions: torch.Tensor) -> torch.Tensor:
@@ -434,10 +461,10 @@ class SkyboxRenderer:
         kernel = numba_kernel()
         if self.backend != "numba" or kernel is None:
             return None
-        fits = texture.padded.dtype == np.uint8 and texture.channels == kernel.CHANNELS
+        fits = texture.dtype == np.uint8 and texture.channels == kernel.CHANNELS
         if not fits and self._strict_numba:
             raise ValueError(f"the numba renderer backend renders {kernel.CHANNELS}-channel uint8 textures, "
-                             f"got {texture.padded.dtype} with {texture.channels} channels; use backend='auto'")
+                             f"got {texture.dtype} with {texture.channels} channels; use backend='auto'")
         return kernel if fits else None
 
     def _render_numba(self, kernel: ModuleType, texture: CubeTexture, pose: Sequence[float] | np.ndarray,
@@ -501,10 +528,14 @@ def load_skybox_strip(path: str | os.PathLike) -> np.ndarray:
 
 
 def downsize_face(face: np.ndarray, size: int = SMALL_FACE_SIZE) -> np.ndarray:
-    """Area-resize a square face by an integer factor, as ``cv2.resize(..., INTER_AREA)`` does.
+    """Area-resize a square face by an integer factor ``k``, as ``cv2.resize(..., INTER_AREA)`` does.
 
-    For an integer factor OpenCV averages each ``k×k`` block; for ``k = 2`` (1024 → 512, the
-    Matterport case) its rounding is ``(sum + 2) >> 2``, which ``(sum + k²/2) // k²`` generalises.
+    OpenCV averages each ``k×k`` block, rounding two ways: for ``k = 2`` (1024 → 512, the Matterport
+    case) its SIMD path computes ``(sum + 2) >> 2`` (ties up); for any other ``k`` it multiplies the
+    sum by the float32 ``1/k²`` and rounds half to even. Checked once against OpenCV (opencv-python
+    5.1, not a dependency) for k = 1, 2, 3, 4, 8 on random faces: identical arrays; and six such
+    512-px faces written by :func:`write_strip_jpeg` are byte-identical to ``cv2.imwrite``'s file.
+    ``tests/plugin/test_rendering.py`` pins both rounding rules.
     """
     face = _check_uint8_image(face, "skybox face")
     side = face.shape[0]
@@ -512,7 +543,9 @@ def downsize_face(face: np.ndarray, size: int = SMALL_FACE_SIZE) -> np.ndarray:
         raise ValueError(f"skybox face is {face.shape[1]}x{side}; expected a square whose side is a multiple of {size}")
     k = side // size
     blocks = face.reshape(size, k, size, k, 3).astype(np.uint32).sum(axis=(1, 3))
-    return ((blocks + (k * k) // 2) // (k * k)).astype(np.uint8)
+    if k == 2:
+        return ((blocks + 2) >> 2).astype(np.uint8)
+    return np.rint(blocks.astype(np.float32) * np.float32(1.0 / (k * k))).astype(np.uint8)
 
 
 def load_sami_faces(root: str | os.PathLike, scan: str, viewpoint: str,

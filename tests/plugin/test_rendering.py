@@ -27,6 +27,7 @@ from tagavlm_plugin.skybox_renderer import (
     SkyboxRenderer,
     cube_face_directions,
     cube_to_world,
+    device_atlas,
     discrete_view_angles,
     downsize_face,
     eye_rays,
@@ -209,6 +210,36 @@ def test_constant_faces_do_not_bleed_across_seams() -> None:
     assert len(set(np.unique(views))) == 6
 
 
+@pytest.mark.parametrize("dtype", [np.uint8, np.float32])
+def test_accelerator_atlas_equals_the_host_atlas(dtype) -> None:
+    """On a GPU the faces are padded on the device (``device_atlas``): the same atlas as the host's, texel for texel.
+
+    Run here on CPU tensors (the same torch ops), with and without a CUDA device; the padded faces
+    the numba kernel reads hold the same texels too.
+    """
+    rng = np.random.default_rng(6)
+    faces = [(rng.integers(0, 256, (7, 7, 3)) if dtype == np.uint8 else rng.random((7, 7, 3))).astype(dtype)
+             for _ in range(6)]
+    texture = CubeTexture.from_faces(faces)
+    host = texture.atlas
+    assert host.shape == (1, 3, 6 * 9, 9) and host.dtype == torch.float32 and host.is_contiguous()
+    devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+    for device in devices:
+        built = device_atlas(texture.faces, device)
+        assert built.is_contiguous() and torch.equal(built.cpu(), host), device
+    padded = texture.padded
+    assert padded.shape == (6, 9, 9, 3) and (padded[:, 1:-1, 1:-1] == np.stack(faces)).all()
+    assert torch.equal(torch.from_numpy(padded).permute(3, 0, 1, 2).reshape(1, 3, 54, 9).float(), host)
+    assert (padded[:, 0, 1:-1] == padded[:, 1, 1:-1]).all() and (padded[:, :, 0] == padded[:, :, 1]).all()
+
+
+def test_cube_texture_refuses_a_bad_face_stack() -> None:
+    with pytest.raises(ValueError, match=r"\(6, S, S, C\)"):
+        CubeTexture(np.zeros((5, 4, 4, 3), dtype=np.uint8))
+    with pytest.raises(ValueError, match=r"\(6, S, S, C\)"):
+        CubeTexture(np.zeros((6, 4, 5, 3), dtype=np.uint8))
+
+
 def test_eye_rays_row_zero_is_the_window_bottom() -> None:
     rays = eye_rays(Camera(width=4, height=2))
     assert rays[0, 0, 1] < 0 < rays[1, 0, 1] and rays[0, 0, 0] < 0 < rays[0, -1, 0]
@@ -228,11 +259,23 @@ def test_bad_inputs_are_refused() -> None:
         downsize_face(np.zeros((100, 100, 3), dtype=np.uint8), 64)
 
 
-def test_downsize_face_is_a_rounded_box_average() -> None:
-    face = np.array([[[0], [1]], [[1], [0]]], dtype=np.uint8).repeat(3, axis=-1)  # sum 2 -> (2 + 2) >> 2 = 1
-    assert downsize_face(face, 1).tolist() == [[[1, 1, 1]]]
+def test_downsize_face_rounds_as_opencv_inter_area() -> None:
+    """OpenCV's INTER_AREA at an integer factor: k = 2 rounds ties up, other k round float32 sum/k² half to even."""
+    tie = np.array([[[0], [1]], [[1], [0]]], dtype=np.uint8).repeat(3, axis=-1)  # sum 2 -> (2 + 2) >> 2 = 1
+    assert downsize_face(tie, 1).tolist() == [[[1, 1, 1]]]
     rng = np.random.default_rng(5)
     big = rng.integers(0, 256, (8, 8, 3), dtype=np.uint8)
     small = downsize_face(big, 4)
     block = big[:2, :2].astype(int).sum(axis=(0, 1))
     assert small[0, 0].tolist() == ((block + 2) // 4).tolist()
+    # k = 4: 16 texels summing to 8 (a tie at 0.5) -> 0 (even), to 24 (1.5) -> 2, to 40 (2.5) -> 2; k = 3: 4.5 / 9 -> 0
+    for total, expected in ((8, 0), (24, 2), (40, 2), (56, 4)):
+        face = np.zeros((4, 4, 3), dtype=np.uint8)
+        face.reshape(-1, 3)[:total // 8] = 8
+        assert downsize_face(face, 1)[0, 0].tolist() == [expected] * 3, total
+    face = np.zeros((3, 3, 3), dtype=np.uint8)
+    face[0, 0] = 40  # 40 / 9 = 4.44 -> 4
+    face[1, 1] = 5   # 45 / 9 = 5 exactly
+    assert downsize_face(face, 1)[0, 0].tolist() == [5, 5, 5]
+    face[1, 1] = 0
+    assert downsize_face(face, 1)[0, 0].tolist() == [4, 4, 4]

@@ -107,6 +107,9 @@ def test_fast_texture_skips_the_float_atlas() -> None:
     texture = CubeTexture.from_strip(np.zeros((8, 48, 3), dtype=np.uint8))
     SkyboxRenderer(CAMERA, backend="numba").render_discrete(texture, np.eye(3), [0])
     assert texture._atlas is None  # the numba path reads the padded uint8 faces only
+    torch_texture = CubeTexture.from_strip(np.zeros((8, 48, 3), dtype=np.uint8))
+    SkyboxRenderer(CAMERA, backend="torch").render_discrete(torch_texture, np.eye(3), [0])
+    assert torch_texture._atlas is not None and torch_texture._padded is not None  # CPU atlas: from the padding
 
 
 def test_torch_fallback_when_numba_is_missing(monkeypatch) -> None:
