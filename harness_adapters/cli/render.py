@@ -39,7 +39,8 @@ checkpoint saw BGR read as RGB)."""
 DEFAULT_SIZE = "640x480"
 DEFAULT_VFOV_DEG = 60.0
 VIEW_JPEG_QUALITY = 95
-"""JPEG quality of exported views (OpenCV's default, which MapGPT's exported views used)."""
+"""JPEG quality of exported views (OpenCV's default, which MapGPT's exported views used). Checked once
+against opencv-python 5.1: a view written here is byte-identical to ``cv2.imwrite`` of its BGR array."""
 PROGRESS_SUFFIX = ".progress"
 """HDF5 runs: ``OUT.partial.progress`` lists the finished keys, one a line (the resume record)."""
 PARTIAL_SUFFIX = ".partial"
@@ -156,13 +157,19 @@ def _init_worker(settings: _RenderSettings) -> None:
     _WORKER["renderer"] = SkyboxRenderer(camera, device=settings.device)
 
 
-def _render_job(job: _Job) -> np.ndarray:
+def _load_job(job: _Job) -> Any:
+    """The viewpoint's cube texture (file read and JPEG decode: host work, thread-safe)."""
     from tagavlm_plugin.skybox_renderer import load_cube_texture
 
     settings: _RenderSettings = _WORKER["settings"]
-    renderer = _WORKER["renderer"]
-    texture = load_cube_texture(settings.skyboxes, job.scan, job.viewpoint, device=renderer.device)
-    views = renderer.render_discrete(texture, job.pose).cpu().numpy()  # (36, H, W, 3) RGB
+    return load_cube_texture(settings.skyboxes, job.scan, job.viewpoint, device=_WORKER["renderer"].device)
+
+
+def _render_job(job: _Job, texture: Any = None) -> np.ndarray:
+    """The 36 views ``(36, H, W, 3)`` uint8 of ``job`` in the settings' channel order."""
+    settings: _RenderSettings = _WORKER["settings"]
+    texture = _load_job(job) if texture is None else texture
+    views = _WORKER["renderer"].render_discrete(texture, job.pose).cpu().numpy()  # (36, H, W, 3) RGB
     return np.ascontiguousarray(views[..., ::-1]) if settings.channel_order == "bgr" else views
 
 
@@ -186,11 +193,11 @@ def _encode(image: np.ndarray, ext: str) -> bytes:
     return buffer.getvalue()
 
 
-def _folder_job(job: _Job) -> str:
+def _folder_job(job: _Job, texture: Any = None) -> str:
     """Render one viewpoint and write its missing view files (each atomically); returns the key."""
     settings: _RenderSettings = _WORKER["settings"]
     paths = _view_paths(Path(settings.output), job, settings.image_format or "jpg")
-    views = _render_job(job)
+    views = _render_job(job, texture)
     paths[0].parent.mkdir(parents=True, exist_ok=True)
     for image, path in zip(views, paths):
         if not path.is_file():
@@ -198,16 +205,33 @@ def _folder_job(job: _Job) -> str:
     return job.key
 
 
-def _hdf5_job(job: _Job) -> tuple[str, np.ndarray]:
-    return job.key, _render_job(job)
+def _hdf5_job(job: _Job, texture: Any = None) -> tuple[str, np.ndarray]:
+    return job.key, _render_job(job, texture)
+
+
+PREFETCH = 2
+"""In-process runs decode this many viewpoints ahead on a thread (PIL releases the GIL while it
+decodes), so the next strip's decode overlaps this one's rendering and writing."""
 
 
 def _map(func: Any, jobs: list[_Job], settings: _RenderSettings, workers: int) -> Iterator[Any]:
-    """``func`` over ``jobs``: in this process for one worker, else a process pool (completion order)."""
+    """``func`` over ``jobs``: in this process for one worker (in order, textures decoded ahead on a
+    thread), else a process pool (completion order)."""
     if workers <= 1:
+        from collections import deque
+        from concurrent.futures import ThreadPoolExecutor
+
         _init_worker(settings)
-        for job in jobs:
-            yield func(job)
+        with ThreadPoolExecutor(1, thread_name_prefix="render-views-decode") as pool:
+            pending: deque = deque()
+            for job in jobs:
+                pending.append((job, pool.submit(_load_job, job)))
+                if len(pending) > PREFETCH:
+                    done, texture = pending.popleft()
+                    yield func(done, texture.result())
+            while pending:
+                done, texture = pending.popleft()
+                yield func(done, texture.result())
         return
     import multiprocessing
 
@@ -393,7 +417,9 @@ def add_render_views_command(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--vfov", type=float, default=DEFAULT_VFOV_DEG, help="vertical field of view, degrees")
     parser.add_argument("--channel-order", choices=CHANNEL_ORDERS, default="rgb",
                         help="rgb (true colours) or bgr (MatterSim's arrays as the authors stored them)")
-    parser.add_argument("--workers", type=int, default=1, help="render processes (default 1)")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="render processes (default 1, which renders on every core; more speed up the "
+                             "jpg/png layouts, whose encoding is single-threaded, not the .h5 layout)")
     parser.add_argument("--device", default="cpu", help="torch device of the renderer (cpu, cuda)")
     parser.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
     parser.set_defaults(func=run_render_views)
