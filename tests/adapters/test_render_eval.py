@@ -8,17 +8,15 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 import yaml
 
 from harness_adapters.cli import main
 from harness_adapters.synthetic.world import WorldConfig, generate_world
-from tagavlm_plugin.image_stores import SkyboxRenderStore
 from tagavlm_plugin.modeling import TagaVLMForConditionalGeneration
 from tagavlm_plugin.presets import tiny_config, tiny_tokenizer
-from tagavlm_plugin.skybox_renderer import faces_to_strip, small_strip_path, write_strip_jpeg
+from tests.skybox_helpers import count_rendering_calls, files_other_than_strips, write_random_strips
 
 FACE = 16
 EPISODES = 3
@@ -32,14 +30,10 @@ def matterport_world(tmp_path_factory) -> tuple[Path, Path]:
     info = generate_world(root, WorldConfig(seen_houses=1, unseen_houses=1, train_paths_per_house=1,
                                             val_paths_per_house=2), images=False)
     scans_dir = root / "matterport_scans"
-    rng = np.random.default_rng(0)
-    for path in sorted(info.connectivity_dir.glob("*_connectivity.json")):
-        scan = path.name[:-len("_connectivity.json")]
-        for item in json.loads(path.read_text()):
-            target = small_strip_path(scans_dir, scan, item["image_id"])
-            target.parent.mkdir(parents=True, exist_ok=True)
-            faces = [rng.integers(0, 256, (FACE, FACE, 3), dtype=np.uint8) for _ in range(6)]
-            write_strip_jpeg(faces_to_strip(faces), target)
+    nodes = [(path.name[:-len("_connectivity.json")], item["image_id"])
+             for path in sorted(info.connectivity_dir.glob("*_connectivity.json"))
+             for item in json.loads(path.read_text())]
+    write_random_strips(scans_dir, nodes, FACE)
     return info.root, scans_dir
 
 
@@ -54,20 +48,8 @@ def checkpoint(tmp_path_factory) -> Path:
 
 def test_eval_runs_tagavlm_on_rendered_skybox_views(matterport_world, checkpoint, tmp_path, monkeypatch) -> None:
     root, scans_dir = matterport_world
-    assert not [p for p in scans_dir.rglob("*") if p.is_file() and not p.name.endswith("_skybox_small.jpg")]
-    calls = {"view": 0, "panorama": 0}
-    view_array, panorama = SkyboxRenderStore.view_array, SkyboxRenderStore.panorama
-
-    def counted_view(self, *args):
-        calls["view"] += 1
-        return view_array(self, *args)
-
-    def counted_panorama(self, *args):
-        calls["panorama"] += 1
-        return panorama(self, *args)
-
-    monkeypatch.setattr(SkyboxRenderStore, "view_array", counted_view)
-    monkeypatch.setattr(SkyboxRenderStore, "panorama", counted_panorama)
+    assert not files_other_than_strips(scans_dir)
+    calls = count_rendering_calls(monkeypatch)
     config = {
         "agent": "tagavlm", "split": "val_unseen", "data_dir": str(root), "max_episodes": EPISODES,
         "batch_size": 1, "progress": False,

@@ -96,5 +96,18 @@ def one_thread() -> Iterator[None]:
         torch.set_num_threads(before)
 
 
+def train_to_end(cfg: Any) -> None:
+    """Set up, train and clean up a ``SapRecipe`` for ``cfg`` (a ``TrainConfig``) on one thread."""
+    from tagavlm_plugin.training.recipe import SapRecipe
+
+    recipe = SapRecipe(cfg)
+    with one_thread():
+        try:
+            recipe.setup()
+            recipe.train()
+        finally:
+            recipe.cleanup()
+
+
 def read_metrics(run_dir: Path) -> list[dict]:
     return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]

@@ -12,7 +12,7 @@ import torch
 from harness_adapters.builtin.env import R2RBatchEnv
 from harness_adapters.builtin.runner import run_episodes
 from harness_adapters.cli.train import make_validation_callback
-from sap_test_helpers import TEST_PROMPT, one_thread, read_metrics, train_config_dict
+from sap_test_helpers import TEST_PROMPT, one_thread, read_metrics, train_config_dict, train_to_end
 from tagavlm_plugin.agent import TagaVLMAgent, TagaVLMAgentConfig
 from tagavlm_plugin.config_utils import ConfigError, from_dict, load_config
 from tagavlm_plugin.image_stores import ImageStoreConfig
@@ -168,13 +168,7 @@ def test_overfit_then_the_agent_walks_the_labelled_actions(tmp_path, sap_dir, vi
         optim={"lr": 1e-6, "warmup_ratio": 0.0, "schedule": "constant"},
         batch={"effective_batch_size": len(samples), "per_device_batch_size": len(samples)},
     ))
-    recipe = SapRecipe(stage2)
-    with one_thread():
-        try:
-            recipe.setup()
-            recipe.train()
-        finally:
-            recipe.cleanup()
+    train_to_end(stage2)
     assert read_metrics(tmp_path / "stage2")[0]["loss"] < OVERFIT_LOSS
 
 
