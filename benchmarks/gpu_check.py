@@ -1,7 +1,7 @@
 """The GPU check: STAR-Att kernels, a full-size TagaVLM-0.5B agent step, training and one FSDP step on CUDA.
 
-On a fresh GPU machine (CUDA torch already installed), from the repository root, one line (the four
-sections' timeouts sum to 7.3 minutes, writing the small world takes seconds; the outer ``timeout``
+On a fresh GPU machine (CUDA torch already installed), from the repository root, one line (the five
+sections' timeouts sum to 8.1 minutes, writing the small world takes seconds; the outer ``timeout``
 stops it at 9 minutes whatever happens, leaving room for a rerun)::
 
     pip install -q -e . && timeout 540 python benchmarks/gpu_check.py --out gpu_check.json
@@ -41,13 +41,20 @@ every section, and a section that times out keeps the records it finished:
 * ``fsdp``: one optimizer step through the same recipe with ``distributed.strategy: fsdp`` under
   ``torchrun --nproc_per_node 1`` (FSDP2, world size 1: nothing is sharded, the engine is exercised),
   checkpoint save included.
+* ``render``: the skybox renderer's CUDA path (``SkyboxRenderer(device="cuda")``, 36 views at
+  640 × 480): per viewpoint JPEG decode (host, PIL), sampling (synchronised) and the whole
+  decode + texture + sampling + copy back, then ``RENDER_PIPELINE_VIEWPOINTS`` viewpoints with the
+  decode in a thread pool overlapping the GPU (the bulk throughput). The views are compared with the
+  CPU torch path (the reference implementation) and, when ``mattersim_render_ref/`` is found
+  (``$TAGAVLM_DATA_DIR`` or ``../shared/data``), with MatterSim's own images; else a synthetic strip.
 
 ``--cpu-smoke`` (alias ``--quick``) runs every section at tiny sizes on CPU (the FSDP section runs
 the recipe's DDP engine under torchrun, since accelerate cannot run FSDP without accelerator
 devices). Prints one table, writes the JSON (``--out``), exits 1 when a section failed. Targets the
 table is read against (issue 19): ``star_sdpa`` <= 1.3x plain time at L = 4,096 in bf16 on a fused
 kernel (never math); full val_unseen (about 16,400 decisions) with the 0.5B model <= 5 minutes at
-batch 8, i.e. >= 55 decisions/s.
+batch 8, i.e. >= 55 decisions/s; the renderer (issue 17) 10x MatterSim's 0.15 s per viewpoint on a
+GPU, i.e. <= 15 ms per viewpoint.
 """
 from __future__ import annotations
 
@@ -113,6 +120,10 @@ SDPA_OPS = {
 }
 """Profiler op name of each SDPA backend: the one recorded in a call is the kernel that ran."""
 TARGET_STAR_VS_PLAIN = 1.3
+TARGET_RENDER_S = 0.015
+"""Issue 17: the renderer 10x MatterSim's warm 36-view sweep (0.15 s, OSMesa, 2 cores) on a GPU."""
+RENDER_PIPELINE_VIEWPOINTS = 32
+RENDER_REF = Path("mattersim_render_ref") / "17DRP5sb8fy_d65b6505904448d1940e679c9a098047"
 VAL_UNSEEN_DECISIONS = 16_443
 """R2R val_unseen: 2,349 instructions x ~7 decisions."""
 TARGET_VAL_UNSEEN_S = 300.0
@@ -153,6 +164,8 @@ class Scale:
     train_steps: int
     train_batch: int
     timeouts_s: dict[str, int] = field(default_factory=dict)
+    render_size: tuple[int, int] = (640, 480)
+    render_pipeline: int = RENDER_PIPELINE_VIEWPOINTS
 
 
 FULL = Scale(
@@ -161,16 +174,17 @@ FULL = Scale(
     timed_runs=10, vision=SIGLIP_SO400M, text=QWEN2_05B, tokenizer_vocab=4096,
     world={"seen_houses": 2, "unseen_houses": 3, "train_paths_per_house": 4, "val_paths_per_house": 2},
     agent_batches=(1, 8), agent_decisions=12, train_steps=20, train_batch=2,
-    timeouts_s={"attention": 130, "agent": 90, "train": 130, "fsdp": 90},
+    timeouts_s={"attention": 130, "agent": 90, "train": 130, "fsdp": 90, "render": 45},
 )
 SMOKE = Scale(
     name="cpu-smoke", device="cpu", model_label="tiny", mixed_precision="no", agent_dtype="float32",
     layouts=SMOKE_LAYOUTS, nodes=(3,), lengths=(48,), timed_runs=1, vision={}, text={}, tokenizer_vocab=1024,
     world={"seen_houses": 1, "unseen_houses": 1, "train_paths_per_house": 1, "val_paths_per_house": 1},
     agent_batches=(1, 2), agent_decisions=2, train_steps=2, train_batch=1,
-    timeouts_s={"attention": 180, "agent": 180, "train": 180, "fsdp": 180},
+    timeouts_s={"attention": 180, "agent": 180, "train": 180, "fsdp": 180, "render": 180},
+    render_size=(160, 120), render_pipeline=3,
 )
-SECTIONS = ("attention", "agent", "train", "fsdp")
+SECTIONS = ("attention", "agent", "train", "fsdp", "render")
 
 
 # --------------------------------------------------------------------------- shared helpers
@@ -596,8 +610,84 @@ def section_fsdp(scale: Scale, recorder: _Recorder, assets: dict) -> None:
     _run_recipe(scale, recorder, assets, "fsdp" if scale.device == "cuda" else "ddp", 1, "fsdp")
 
 
+# --------------------------------------------------------------------------- render
+def _render_strips(assets: dict) -> list[dict]:
+    """MatterSim's reference strips (with their views) when the data folder has them, else a synthetic strip."""
+    from benchmarks.rendering import POSE, synthetic_strip_jpeg
+
+    data_dir = Path(os.environ.get("TAGAVLM_DATA_DIR", REPO_ROOT.parent / "shared" / "data"))
+    folder = data_dir / RENDER_REF
+    if (folder / "meta.json").is_file():
+        pose = json.loads((folder / "meta.json").read_text())["pose_row_major_4x4"]
+        return [{"name": name, "jpeg": (folder / f"input_{name}.jpg").read_bytes(), "pose": pose,
+                 "reference": folder} for name in ("checker", "smooth")]
+    return [{"name": "synthetic", "jpeg": synthetic_strip_jpeg(Path(assets["scratch"])), "pose": POSE,
+             "reference": None}]
+
+
+def section_render(scale: Scale, recorder: _Recorder, assets: dict) -> None:
+    import io
+    from concurrent.futures import ThreadPoolExecutor
+
+    import numpy as np
+    from PIL import Image
+
+    from tagavlm_plugin.constants import NUM_VIEWS
+    from tagavlm_plugin.skybox_renderer import Camera, CubeTexture, SkyboxRenderer
+
+    device = torch.device(scale.device)
+    width, height = scale.render_size
+    camera = Camera(width=width, height=height)
+    renderer = SkyboxRenderer(camera, device=device, backend="torch")
+    host = SkyboxRenderer(camera, device="cpu", backend="torch")
+    threads = max(1, min(8, os.cpu_count() or 1))
+    for strip in _render_strips(assets):
+        data, pose = strip["jpeg"], strip["pose"]
+
+        def decode(data: bytes = data) -> np.ndarray:
+            with Image.open(io.BytesIO(data)) as image:
+                return np.asarray(image.convert("RGB"))
+
+        def texture(data: bytes = data) -> CubeTexture:
+            return CubeTexture.from_strip(decode(data), device)  # host work only; the atlas is built on first use
+
+        def viewpoint(pose: list = pose) -> torch.Tensor:
+            return renderer.render_discrete(texture(), pose).cpu()
+
+        views = viewpoint()
+        decoded = texture()
+        decoded.atlas  # noqa: B018 - uploaded once for the sampling-only timing
+        runs = scale.timed_runs
+        record = {"kind": "render", "strip": strip["name"], "size": f"{width}x{height}", "views": NUM_VIEWS,
+                  "device": str(device), "decode_ms": _time_ms(decode, torch.device("cpu"), runs),
+                  "sampling_ms": _time_ms(lambda: renderer.render_discrete(decoded, pose), device, runs),
+                  "viewpoint_ms": _time_ms(viewpoint, torch.device("cpu"), runs)}
+        count = scale.render_pipeline
+        with ThreadPoolExecutor(threads) as pool:
+            started = time.perf_counter()
+            for item in pool.map(lambda _: texture(), range(count)):
+                renderer.render_discrete(item, pose).cpu()
+            record["pipelined_ms_per_viewpoint"] = (time.perf_counter() - started) * 1e3 / count
+        record["decode_threads"] = threads
+        expected = host.render_discrete(CubeTexture.from_strip(decode()), pose)
+        diff = (views.int() - expected.int()).abs()
+        record["vs_cpu_max_diff"] = int(diff.max())
+        record["vs_cpu_fraction_differing"] = float((diff > 0).float().mean())
+        if strip["reference"] is not None and (width, height) == (640, 480):
+            within, errors = [], []
+            for index in range(NUM_VIEWS):
+                with Image.open(strip["reference"] / f"{strip['name']}_v{index:02d}.png") as image:
+                    ref = torch.from_numpy(np.asarray(image.convert("RGB")).copy()).int()
+                gap = (views[index].int() - ref).abs()
+                within.append(float((gap <= 2).all(dim=-1).float().mean()))
+                errors.append(float(gap.float().mean()))
+            record["mattersim_min_fraction_within_2"] = min(within)
+            record["mattersim_max_mae"] = max(errors)
+        recorder.write(record)
+
+
 SECTION_FUNCTIONS = {"attention": section_attention, "agent": section_agent, "train": section_train,
-                     "fsdp": section_fsdp}
+                     "fsdp": section_fsdp, "render": section_render}
 
 
 # --------------------------------------------------------------------------- orchestration
@@ -692,6 +782,17 @@ def table_rows(report: dict) -> list[list[str]]:
                          f"computed {r['computed_mib']:.0f} MiB (README formula at this L; README: "
                          f"~{README_05B_DDP_GB:.0f} GB at 2 x 4,300); setup {r['setup_s']:.1f} s, "
                          f"save {r['save_s']:.1f} s, loss {_fmt(r['final_loss'], 3)}"])
+    for r in sections.get("render", {}).get("records", []):
+        versus = (f"vs CPU torch path: max diff {r['vs_cpu_max_diff']}/255 on "
+                  f"{100 * r['vs_cpu_fraction_differing']:.3f}%")
+        if "mattersim_max_mae" in r:
+            versus += (f"; vs MatterSim: >= {100 * r['mattersim_min_fraction_within_2']:.3f}% within 2/255, "
+                       f"MAE <= {r['mattersim_max_mae']:.3f}")
+        rows.append(["render", f"{r['strip']} strip, {r['views']} views at {r['size']}: decode + texture + sampling + "
+                     f"copy back (decode {r['decode_ms']:.1f} ms, sampling {r['sampling_ms']:.1f} ms)", "uint8", "-",
+                     _fmt(r["viewpoint_ms"]), "-", "-", "-",
+                     f"pipelined ({r['decode_threads']} decode threads): {r['pipelined_ms_per_viewpoint']:.1f} ms "
+                     f"per viewpoint; {versus}"])
     for name, outcome in sections.items():
         if outcome["status"] != "ok":
             last = (outcome.get("error_tail") or "").strip().splitlines()
@@ -727,6 +828,12 @@ def verdicts(report: dict) -> list[str]:
         met = "met" if r["decisions_per_s"] >= TARGET_DECISIONS_PER_S else "MISSED"
         out.append(f"agent batch {r['batch']}: {r['decisions_per_s']:.1f} decisions/s, val_unseen ~"
                    f"{r['val_unseen_estimate_s']:.0f} s (target <= {TARGET_VAL_UNSEEN_S:.0f} s: {met})")
+    for r in sections.get("render", {}).get("records", []):
+        best = min(r["viewpoint_ms"], r["pipelined_ms_per_viewpoint"]) / 1e3
+        met = "met" if best <= TARGET_RENDER_S else "MISSED"
+        out.append(f"render {r['strip']} on {r['device']}: {r['viewpoint_ms']:.1f} ms per viewpoint alone, "
+                   f"{r['pipelined_ms_per_viewpoint']:.1f} ms pipelined (target <= {1e3 * TARGET_RENDER_S:.0f} ms, "
+                   f"10x MatterSim: {met})")
     for name in ("train", "fsdp"):
         for r in sections.get(name, {}).get("records", []):
             if r["peak_mib"] is not None:

@@ -10,9 +10,17 @@ Run from the repository root::
 Stages of one viewpoint, as ``tagavlm render-views`` and the ``skybox_render`` store run them:
 
 * ``decode``: the ``_skybox_small.jpg`` strip (six 512-px faces, JPEG quality 95) to a uint8 array (PIL);
-* ``texture``: the padded faces (``CubeTexture.from_strip``; for torch also the float atlas on the device);
+* ``texture``: the cube texture (``CubeTexture.from_strip``) with the backend's padded form: the padded
+  uint8 faces (numba) or the float atlas on the device (torch);
 * ``sampling``: the 36 views (``SkyboxRenderer.render_discrete``; on CUDA synchronised, copy back included);
 * ``encode``: the 36 views as JPEG quality 95 (the folder layout; the HDF5 layout skips it).
+
+Then ``tagavlm render-views`` itself, end to end (file read, decode, render, encode or HDF5 write),
+on a temporary folder laid out as the Matterport download: ``--bulk`` viewpoints of one scan (the
+same strip, each with its own pose), HDF5 and JPEG-folder layouts, 1, 2 and as many worker processes
+as cores (at most 8), in
+seconds per viewpoint and the projected time for all ``ALL_VIEWPOINTS`` viewpoints of the graphs
+(``--device cuda`` too when a GPU is present).
 
 CPU runs both backends side by side (``torch``: elementwise passes + ``grid_sample``; ``numba``: the
 fused kernel, when numba is installed). The numba kernel is compiled on a process's first call, or
@@ -29,7 +37,9 @@ from __future__ import annotations
 
 import argparse
 import io
+import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -55,6 +65,8 @@ from tagavlm_plugin.skybox_renderer import (  # noqa: E402
     write_strip_jpeg,
 )
 
+ALL_VIEWPOINTS = 10_567
+"""Included viewpoints of the 90 Matterport3D connectivity graphs (what a full ``render-views`` run renders)."""
 SIMULATOR_SWEEP_S = 0.15
 """MatterSim (OSMesa, 2 CPU cores), warm 36-view sweep at 640x480 (issue 17)."""
 GPU_TARGET_SPEEDUP = 10.0
@@ -126,8 +138,8 @@ def run_backend(device: str, backend: str, data: bytes, camera: Camera, repeats:
 
     def texture_stage() -> CubeTexture:
         texture = CubeTexture.from_strip(strip, device)
-        if backend == "torch":
-            texture.atlas  # noqa: B018 - the torch path's float atlas is part of its per-viewpoint cost
+        # Each path's padded form is made on first use and is part of its per-viewpoint cost.
+        texture.atlas if backend == "torch" else texture.padded  # noqa: B018
         return texture
 
     t_decode, strip = best_time(lambda: decode(data), repeats, sync)
@@ -201,12 +213,70 @@ def compile_times() -> tuple[float, float]:
     return times[0], times[1]
 
 
+def bulk_folder(tmp: Path, data: bytes, viewpoints: int) -> tuple[Path, Path]:
+    """``tmp/scans/{scan}/matterport_skybox_images/{vp}_skybox_small.jpg`` and ``tmp/data/connectivity``."""
+    scan = "benchScan"
+    strips = tmp / "scans" / scan / "matterport_skybox_images"
+    strips.mkdir(parents=True)
+    (tmp / "data" / "connectivity").mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    items = []
+    for k in range(viewpoints):
+        vp = f"vp{k:04d}"
+        (strips / f"{vp}_skybox_small.jpg").write_bytes(data)
+        angle = rng.uniform(0.0, 2.0 * np.pi)
+        pose = np.eye(4)
+        pose[:2, :2] = [[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]]
+        items.append({"image_id": vp, "pose": pose.ravel().tolist(), "included": True})
+    (tmp / "data" / "connectivity" / f"{scan}_connectivity.json").write_text(json.dumps(items))
+    (tmp / "data" / "connectivity" / "scans.txt").write_text(scan + "\n")
+    return tmp / "scans", tmp / "data"
+
+
+def bulk_runs(data: bytes, viewpoints: int, size: str, workers: list[int], devices: list[str]) -> None:
+    """Time ``tagavlm render-views`` as a user starts it (a fresh process) per device, layout and workers.
+
+    Each configuration runs twice, on 1 viewpoint and on all ``viewpoints``: the difference over
+    ``viewpoints - 1`` is the steady cost per viewpoint, the rest the process's start-up (imports,
+    the worker pool, the kernel's cache load).
+    """
+    print(f"\nrender-views end to end: {viewpoints} viewpoints at {size}, a fresh process per run, "
+          f"load average {os.getloadavg()[0]:.1f}")
+    print(f"  {'device':<7} {'layout':<11} {'workers':>7} {'start-up s':>11} {'s/viewpoint':>12} "
+          f"{'all ' + format(ALL_VIEWPOINTS, ',') + ' viewpoints':>23}")
+    with tempfile.TemporaryDirectory(prefix="render-bench-") as folder:
+        tmp = Path(folder)
+        skyboxes, data_dir = bulk_folder(tmp, data, viewpoints)
+        root = Path(__file__).resolve().parents[1]
+
+        def run(device: str, output: Path, count: int, only: list[str] | None) -> float:
+            command = [sys.executable, "-m", "harness_adapters.cli", "render-views", "--skyboxes", str(skyboxes),
+                       "--data-dir", str(data_dir), "--output", str(output), "--size", size, "--workers", str(count),
+                       "--device", device, "--no-progress"] + (["--viewpoints", *only] if only else [])
+            start = time.perf_counter()
+            subprocess.run(command, check=True, capture_output=True, text=True, cwd=root)
+            wall = time.perf_counter() - start
+            shutil.rmtree(output) if output.is_dir() else output.unlink()
+            return wall
+
+        for device in devices:
+            for layout, name in (("hdf5", "views.h5"), ("jpg folder", "views")):
+                for count in workers:
+                    one = run(device, tmp / f"one-{name}", count, ["vp0000"])
+                    full = run(device, tmp / name, count, None)
+                    per = (full - one) / max(1, viewpoints - 1)
+                    print(f"  {device:<7} {layout:<11} {count:>7} {one - per:>11.2f} {per:>12.4f} "
+                          f"{per * ALL_VIEWPOINTS / 3600:>21.2f} h")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="160x120, one timed run (a smoke run in seconds)")
     parser.add_argument("--skybox", type=Path, default=None, help="a real {vp}_skybox_small.jpg (default: synthetic)")
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2: the target's cores)")
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per stage (minimum reported)")
+    parser.add_argument("--bulk", type=int, default=None,
+                        help="viewpoints of the render-views run (default 24; 2 with --quick; 0 skips it)")
     parser.add_argument("--no-cuda", action="store_true", help="skip the CUDA run even when a GPU is present")
     parser.add_argument("--no-compile-check", action="store_true",
                         help="skip the two subprocesses that time the numba kernel's cold compile and cached load")
@@ -235,6 +305,11 @@ def main() -> None:
                SIMULATOR_SWEEP_S / GPU_TARGET_SPEEDUP)
     else:
         print("\ncuda: not available (no GPU run)")
+    bulk = args.bulk if args.bulk is not None else (2 if args.quick else 24)
+    if bulk > 0:
+        devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() and not args.no_cuda else [])
+        workers = [1] if args.quick else sorted({1, 2, min(8, os.cpu_count() or 1)})
+        bulk_runs(data, bulk, f"{width}x{height}", workers, devices)
 
 
 if __name__ == "__main__":

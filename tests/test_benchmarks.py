@@ -2,11 +2,12 @@
 
 The scripts are discovered, not listed, so a new benchmark without ``--quick`` (argparse exits 2 on
 the unknown flag) or one that breaks fails here. ``gpu_check.py --quick`` is its ``--cpu-smoke``:
-every section (STAR kernels, agent step, recipe training, the torchrun engine step) at tiny sizes
-on CPU; its JSON must show every section finished with records. Nothing here checks a time.
+every section (STAR kernels, agent step, recipe training, the torchrun engine step, the renderer)
+at tiny sizes on CPU; its JSON must show every section finished with records. Nothing here checks a time.
 """
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import os
@@ -25,7 +26,7 @@ QUICK_TIMEOUT_S = 900
 KNOWN_BENCHMARKS = {
     "agent_step.py", "demo_training.py", "gpu_check.py", "harness.py", "rendering.py", "star_attention.py",
 }
-GPU_CHECK_SECTIONS = {"attention", "agent", "train", "fsdp"}
+GPU_CHECK_SECTIONS = {"attention", "agent", "train", "fsdp", "render"}
 README_05B_DDP_GB = (9.6, 0.37, 0.25)
 """README memory table, 0.5B DDP row: weights + gradients + optimizer, saved layer inputs, MLP recompute (GB)."""
 
@@ -84,7 +85,29 @@ def test_gpu_check_smoke_finishes_every_section_with_records(tmp_path_factory):
     assert {r["batch"] for r in sections["agent"]["records"]} == {1, 2}
     assert all(r["decisions"] > 0 for r in sections["agent"]["records"])
     assert sections["fsdp"]["records"][0]["engine"] == "MULTI_CPU", "the engine step runs under torchrun"
-    assert "| attention |" in done.stdout and "| fsdp |" in done.stdout
+    render = sections["render"]["records"]
+    assert render and all(r["vs_cpu_max_diff"] == 0 and r["views"] == 36 for r in render)  # CPU vs CPU: identical
+    assert "| attention |" in done.stdout and "| fsdp |" in done.stdout and "| render |" in done.stdout
+    assert "target: render" in done.stdout
+
+
+def test_gpu_check_render_section_compares_with_mattersim_at_full_size(tmp_path):
+    """The render section's comparison with MatterSim's images (640 x 480 only), run on CPU: the pose is read
+    from the reference's meta.json and the colours are compared in the same order, so it must pass here."""
+    gpu_check = _gpu_check()
+    data_dir = Path(os.environ.get("TAGAVLM_DATA_DIR", REPO_ROOT.parent / "shared" / "data"))
+    if not (data_dir / gpu_check.RENDER_REF / "meta.json").is_file():
+        pytest.skip(f"no MatterSim render reference under {data_dir} (set TAGAVLM_DATA_DIR)")
+    scale = dataclasses.replace(gpu_check.SMOKE, render_size=(640, 480), render_pipeline=1)
+    records = tmp_path / "render.jsonl"
+    gpu_check.section_render(scale, gpu_check._Recorder(records), {"scratch": str(tmp_path)})
+    rows = [json.loads(line) for line in records.read_text().splitlines()]
+    assert [r["strip"] for r in rows] == ["checker", "smooth"]
+    for r in rows:
+        assert r["vs_cpu_max_diff"] == 0
+        assert r["mattersim_min_fraction_within_2"] >= 0.999 and r["mattersim_max_mae"] <= 0.1, r
+    report = {"sections": {"render": {"status": "ok", "records": rows}}}
+    assert any(line.startswith("render checker on cpu") for line in gpu_check.verdicts(report))
 
 
 def test_sdpa_backend_is_read_from_the_kernel_that_ran():
