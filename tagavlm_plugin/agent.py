@@ -522,10 +522,7 @@ class TagaVLMAgent(NavAgent):
                     images = [node_image(self.image_store, scan, spec) for scan, spec in chunk]
                     # pixels: (n, 3, S, S)
                     pixels = self.processor.image_processor(images).to(self.device, dtype=self.model.dtype)
-                    if pooled:
-                        encoded.append(self.model.encode_images(pixels))  # (n, T, H)
-                    else:
-                        encoded.append(self.model.encode_images(pixels, pool=False))  # (n, T_unpooled, H)
+                    encoded.append(self.model.encode_images(pixels, pool=pooled))  # (n, T or T_unpooled, H)
             tokens = torch.cat(encoded)  # (M, T, H)
             for (scan, spec), row in zip(keys, tokens):
                 for st in missing[(scan, spec)]:
@@ -537,10 +534,8 @@ class TagaVLMAgent(NavAgent):
             # so a spec missing from the current prompt is never needed again: keep memory bounded.
             cache = st.token_cache(pooled)
             kept = {node.image: cache[node.image] for node in prompt.nodes}
-            if pooled:
-                st.visual_tokens = kept
-            else:
-                st.unpooled_tokens = kept
+            cache.clear()
+            cache.update(kept)
         return torch.stack([st.token_cache(pooled)[node.image] for st, prompt in zip(states, prompts)
                             for node in prompt.nodes])  # (N, T, H)
 

@@ -188,7 +188,8 @@ def test_each_distinct_node_image_is_encoded_once_per_episode(reluctant_model, t
     agent = _agent(reluctant_model, tokenizer, max_decisions=4, batch_size=1)
     encoded: list[int] = []
     real = agent.model.encode_images
-    monkeypatch.setattr(agent.model, "encode_images", lambda pixels: encoded.append(len(pixels)) or real(pixels))
+    monkeypatch.setattr(agent.model, "encode_images",
+                        lambda pixels, **kw: encoded.append(len(pixels)) or real(pixels, **kw))
     env = FakeDuetEnv(batch_size=1, n_episodes=1)
     episode, ob = _first_observation(env)
     agent.reset(episode)
