@@ -14,6 +14,7 @@ from harness_adapters.demo.pipeline import (
     load_demo_config,
     pick_episodes,
     run_demo,
+    torch_threads,
     train_key,
     train_variants,
 )
@@ -117,15 +118,11 @@ def test_the_weights_do_not_depend_on_parallel_training_or_the_callers_threads(t
                                  log=lambda message: None, poll_s=0.5)
         return {v: (final / "model.safetensors").read_bytes() for v, (final, _, _) in trained.items()}
 
-    previous = torch.get_num_threads()
-    torch.set_num_threads(2)
-    try:
+    with torch_threads(2):
         parallel = weights("train.parallel=true")
         in_turn = weights("train.parallel=false")
         assert torch.get_num_threads() == 2  # restored after training
         two_threads = weights("train.parallel=false", "train.threads=2")
-    finally:
-        torch.set_num_threads(previous)
     for variant in MODEL_VARIANTS:
         assert parallel[variant] == in_turn[variant], variant
         assert two_threads[variant] != in_turn[variant], variant

@@ -9,6 +9,7 @@ import pytest
 import torch
 from PIL import Image
 
+from harness_adapters.demo.pipeline import torch_threads
 from harness_adapters.duet import TagaVLMDuetAgent
 from tagavlm_plugin.agent import STOP_KEY, TagaVLMAgent, TagaVLMAgentConfig, load_agent_config
 from tagavlm_plugin.agent_api import PRIVILEGED_KEYS, Episode
@@ -50,10 +51,8 @@ class RandomImageStore(ImageStore):
 @pytest.fixture(scope="module", autouse=True)
 def single_thread():
     """Tiny models are latency-bound: one thread avoids oversubscribing a shared CPU."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+    with torch_threads(1):
+        yield
 
 
 @pytest.fixture(scope="module")

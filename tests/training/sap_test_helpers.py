@@ -12,11 +12,11 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
-import torch
 import yaml
 
+from harness_adapters.demo.pipeline import torch_threads
 from tagavlm_plugin.prompt import PromptConfig
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -85,15 +85,9 @@ def subprocess_env() -> dict[str, str]:
 
 
 
-@contextlib.contextmanager
-def one_thread() -> Iterator[None]:
+def one_thread() -> contextlib.AbstractContextManager[None]:
     """Run a block with one intra-op thread (restored afterwards)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
+    return torch_threads(1)
 
 
 def train_to_end(cfg: Any) -> None:
