@@ -36,11 +36,10 @@ from typing import Any
 
 import numpy as np
 
+from harness_adapters.builtin.evaluate import RESULTS_FILE, RUN_FILE
 from harness_adapters.builtin.metrics import PERCENT, aggregate, episode_metrics
 from tagavlm_plugin.config_utils import ConfigError
 
-RESULTS_FILE = "results.jsonl"
-RUN_FILE = "run.json"
 MAPGPT_CASE_PREFIX = "case_InstrID_"
 """MapGPT's ``BaseAgent.test`` saves one ``case_InstrID_{instr_id}.json`` per episode with ``--save_pred``."""
 DUET_FILE_SPLIT = re.compile(r"^(?:submit|detail)_(?P<split>.+)\.json$")
