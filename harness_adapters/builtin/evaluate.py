@@ -114,18 +114,7 @@ class EvalConfig:
 
     def resolved_data_dir(self) -> Path:
         """``data_dir`` or ``$TAGAVLM_DATA_DIR``, checked to hold ``r2r/`` and ``connectivity/``."""
-        data_dir = self.data_dir
-        if data_dir is None:
-            env = os.environ.get(DATA_DIR_ENV)
-            if not env:
-                raise ConfigError(f"data_dir: not set; pass --data-dir DIR or set {DATA_DIR_ENV}")
-            data_dir = Path(env)
-        for sub in ("r2r", "connectivity"):
-            if not (data_dir / sub).is_dir():
-                raise ConfigError(
-                    f"data_dir: {data_dir / sub} not found (expected a folder with r2r/ and connectivity/)"
-                )
-        return data_dir
+        return resolve_data_dir(self.data_dir)
 
     def resolved_output(self) -> Path:
         return self.output if self.output is not None else DEFAULT_OUTPUT_ROOT / f"{self.agent}_{self.split}"
@@ -140,6 +129,21 @@ class EvalOutcome:
     newly_run: int
     metrics: dict[str, Any] | None
     """metrics.json content; ``None`` keys are absent for a split without ground truth."""
+
+
+def resolve_data_dir(data_dir: str | os.PathLike | None, field: str = "data_dir") -> Path:
+    """``data_dir`` or ``$TAGAVLM_DATA_DIR``, checked to hold ``r2r/`` and ``connectivity/``
+    (errors name ``field``, the config field or flag the user sets)."""
+    if data_dir is None:
+        env = os.environ.get(DATA_DIR_ENV)
+        if not env:
+            raise ConfigError(f"{field}: not set; pass --data-dir DIR or set {DATA_DIR_ENV}")
+        data_dir = env
+    data_dir = Path(data_dir)
+    for sub in ("r2r", "connectivity"):
+        if not (data_dir / sub).is_dir():
+            raise ConfigError(f"{field}: {data_dir / sub} not found (expected a folder with r2r/ and connectivity/)")
+    return data_dir
 
 
 def _write_json_atomic(path: Path, data: Any) -> None:

@@ -28,6 +28,7 @@ SUBCOMMANDS = (
     "harness_adapters.cli.train:add_train_command",  # train
     "harness_adapters.cli.render:add_render_views_command",  # render-views
     "harness_adapters.cli.render:add_downsize_skybox_command",  # downsize-skybox
+    "harness_adapters.cli.make_r4r:add_make_r4r_command",  # make-r4r
 )
 EXIT_USAGE = 2
 """Exit status for a bad config, flag or file (argparse's convention)."""
