@@ -91,8 +91,8 @@ def _is_number(value: object) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
-def _item_problems(item: object, n: int) -> list[str]:
-    """Every problem of one annotation item, each naming the entry and the field."""
+def item_problems(item: object, n: int) -> list[str]:
+    """Every problem of one R2R-format annotation item (``n``: its position), each naming the entry and the field."""
     if not isinstance(item, dict):
         return [f"item #{n} is a {type(item).__name__}, expected an object"]
     missing = [k for k in REQUIRED_ITEM_KEYS if k not in item]
@@ -156,8 +156,8 @@ def load_episodes_file(path: str | Path, connectivity: Connectivity | None = Non
     first_item: dict[str, int] = {}
     episodes: list[dict] = []
     for n, item in enumerate(items):
-        item_problems = _item_problems(item, n)
-        problems += item_problems
+        found = item_problems(item, n)
+        problems += found
         if isinstance(item, dict) and "path_id" in item and not isinstance(item["path_id"], (dict, list)):
             key = str(item["path_id"])
             if key in first_item:
@@ -165,7 +165,7 @@ def load_episodes_file(path: str | Path, connectivity: Connectivity | None = Non
                                 "(instr_ids would collide)")
             else:
                 first_item[key] = n
-        if item_problems:
+        if found:
             continue
         encodings = item.get("instr_encodings")
         for k, instruction in enumerate(item["instructions"]):
