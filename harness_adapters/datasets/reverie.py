@@ -19,7 +19,7 @@ As DUET's ``reverie/data_utils.py`` and ``reverie/env.py``:
 Every file is validated whole before anything runs, and a problem names the file and the item: an
 id that is not ``[A-Za-z0-9_-]+`` (ids become paths), a box outside the view, a ``visible_pos`` and
 ``bbox2d`` of different lengths, an episode whose object is not in the boxes or is visible from no
-viewpoint, a goal viewpoint that is not on the scan's graph.
+viewpoint, or only from viewpoints off the scan's graph.
 """
 from __future__ import annotations
 
@@ -207,7 +207,7 @@ def load_reverie_episodes(path: str | Path, connectivity: Connectivity | None = 
     splits with targets ``obj_id`` (a string), ``distance`` and ``goal_viewpoints`` (privileged).
     Items are validated whole as R2R items are (:func:`episodes.item_problems`), then, with
     ``connectivity``, their paths as :func:`episodes.check_episodes` does, and with ``boxes`` their
-    targets: listed in the boxes, visible from at least one viewpoint of the scan's graph.
+    targets: listed in the boxes, visible from at least one included viewpoint of the scan's graph.
     """
     path = Path(path)
     items = read_json_file(path, "REVERIE annotations")
@@ -260,11 +260,10 @@ def _attach_goals(episodes: list[dict], boxes: ObjectBoxes, connectivity: Connec
             problems.append(f"{where} is not in {boxes.source}")
         elif not goals:
             problems.append(f"{where} is visible from no viewpoint in {boxes.source} (no goal to reach)")
-        elif connectivity is not None:
-            graph = connectivity.graph(scan)
-            off_graph = [vp for vp in goals if vp not in graph]
-            if off_graph:
-                problems.append(f"{where}: goal viewpoint {off_graph[0]} is not an included viewpoint of the graph")
+        elif connectivity is not None and not any(vp in connectivity.graph(scan) for vp in goals):
+            # Goals off the graph (excluded sweeps) are kept, as DUET keeps them: they are never reached.
+            problems.append(f"{where} is visible only from viewpoints off the navigation graph "
+                            f"({', '.join(goals[:3])}{', ...' if len(goals) > 3 else ''})")
         episode["goal_viewpoints"] = goals
     if problems:
         raise AnnotationError(source, problems)

@@ -181,15 +181,18 @@ def _shade(distance: np.ndarray) -> np.ndarray:
     return np.clip(1.0 - SHADE_PER_M * distance, MIN_SHADE, 1.0)
 
 
-def cast(scene: _Scene, origin: tuple[float, float], headings: np.ndarray, tan_pitch: np.ndarray) -> np.ndarray:
-    """Colours of the pixels of ``len(headings)`` columns.
+@dataclass
+class _Hits:
+    """The nearest surface covering each pixel of a batch of columns (see :func:`_surface_hits`)."""
 
-    ``headings`` (C,) radians clockwise from +y; ``tan_pitch`` (C, P) tangent of each pixel's
-    vertical angle (positive up). Returns float RGB (C, P, 3).
-    """
-    o = np.asarray(origin, float)  # (2,)
-    d = np.stack([np.sin(headings), np.cos(headings)], axis=-1)  # (C, 2) unit directions
+    hit_any: np.ndarray  # (C, P) bool: a wall or landmark covers the pixel
+    hit_surface: np.ndarray  # (C, P) surface id: wall segments first, then landmark cylinders
+    hit_t: np.ndarray  # (C, P) distance along the ray
+    hit_z: np.ndarray  # (C, P) height of the hit on the surface
 
+
+def _surface_hits(scene: _Scene, o: np.ndarray, d: np.ndarray, tan_pitch: np.ndarray) -> _Hits:
+    """Intersect columns (unit directions ``d`` (C, 2) from ``o``) with walls and landmarks."""
     # rays x wall segments: o + t d = p + s (q - p)
     e = scene.seg_q - scene.seg_p  # (S, 2)
     w = scene.seg_p - o  # (S, 2)
@@ -208,9 +211,7 @@ def cast(scene: _Scene, origin: tuple[float, float], headings: np.ndarray, tan_p
 
     t_all = np.concatenate([t_seg, t_cyl], axis=1)  # (C, M)
     z_all = np.concatenate([scene.seg_z, scene.cyl_z], axis=0)  # (M, 2)
-    rgb_all = np.concatenate([scene.seg_rgb, scene.cyl_rgb], axis=0)  # (M, 3)
     full_all = np.concatenate([scene.seg_full, np.zeros(len(scene.cyl_r), bool)])  # (M,)
-    shaded_all = np.concatenate([np.ones(len(scene.seg_full), bool), np.zeros(len(scene.cyl_r), bool)])
 
     # Only hits up to the first floor-to-ceiling wall can be seen; keep the nearest K per column.
     order = np.argsort(t_all, axis=1)  # (C, M)
@@ -229,6 +230,37 @@ def cast(scene: _Scene, origin: tuple[float, float], headings: np.ndarray, tan_p
     hit_surface = np.take_along_axis(order, first, axis=1)  # (C, P) surface ids
     hit_t = np.take_along_axis(t_k, first, axis=1)  # (C, P)
     hit_z = np.take_along_axis(z, first[:, None, :], axis=1)[:, 0, :]  # (C, P) height on the surface
+    return _Hits(hit_any, hit_surface, hit_t, hit_z)
+
+
+def _directions(headings: np.ndarray) -> np.ndarray:
+    return np.stack([np.sin(headings), np.cos(headings)], axis=-1)  # (C, 2) unit directions
+
+
+def landmark_ids(scene: _Scene, origin: tuple[float, float], headings: np.ndarray,
+                 tan_pitch: np.ndarray) -> np.ndarray:
+    """Index (into ``house.landmarks``) of the landmark each pixel shows, or -1: int (C, P).
+
+    The same intersections as :func:`cast`, so a landmark's pixels here are exactly its pixels in
+    the rendered image.
+    """
+    hits = _surface_hits(scene, np.asarray(origin, float), _directions(headings), tan_pitch)
+    walls = len(scene.seg_full)
+    return np.where(hits.hit_any & (hits.hit_surface >= walls), hits.hit_surface - walls, -1)
+
+
+def cast(scene: _Scene, origin: tuple[float, float], headings: np.ndarray, tan_pitch: np.ndarray) -> np.ndarray:
+    """Colours of the pixels of ``len(headings)`` columns.
+
+    ``headings`` (C,) radians clockwise from +y; ``tan_pitch`` (C, P) tangent of each pixel's
+    vertical angle (positive up). Returns float RGB (C, P, 3).
+    """
+    o = np.asarray(origin, float)  # (2,)
+    d = _directions(headings)
+    hits = _surface_hits(scene, o, d, tan_pitch)
+    hit_any, hit_surface, hit_t, hit_z = hits.hit_any, hits.hit_surface, hits.hit_t, hits.hit_z
+    rgb_all = np.concatenate([scene.seg_rgb, scene.cyl_rgb], axis=0)  # (M, 3)
+    shaded_all = np.concatenate([np.ones(len(scene.seg_full), bool), np.zeros(len(scene.cyl_r), bool)])
 
     # floor (looking down) or ceiling (looking up) where no surface covers the pixel
     down = tan_pitch < 0  # (C, P)
@@ -258,8 +290,8 @@ def _to_uint8(rgb: np.ndarray) -> np.ndarray:
     return np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
 
 
-def render_views(scene: _Scene, vp: Viewpoint, cfg: RenderConfig) -> np.ndarray:
-    """The 36 discrete views of ``vp``: uint8 (36, H, W, 3), index ``12·row + col``."""
+def _view_rays(cfg: RenderConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Column headings (12·W,) and pixel pitch tangents (12·W, 3·H) of the 36 discrete views."""
     W, H = cfg.view_width, cfg.view_height
     focal = (H / 2) / math.tan(math.radians(cfg.vfov_deg) / 2)  # pixels
     u = np.arange(W) + 0.5 - W / 2  # (W,) right of the optical axis
@@ -271,10 +303,28 @@ def render_views(scene: _Scene, vp: Viewpoint, cfg: RenderConfig) -> np.ndarray:
     elevations = (np.arange(VIEW_ROWS) - HORIZON_ROW) * VIEW_STEP_RAD  # (3,)
     pitch = elevations[None, :, None] + pixel_pitch[:, None, :]  # (W, 3, H)
     tan_pitch = np.tile(np.tan(pitch).reshape(W, VIEW_ROWS * H), (VIEWS_PER_ROW, 1))  # (12·W, 3·H)
-    pixels = cast(scene, (vp.x, vp.y), headings, tan_pitch)  # (12·W, 3·H, 3)
-    pixels = pixels.reshape(VIEWS_PER_ROW, W, VIEW_ROWS, H, 3)  # (col, x, row, y, rgb)
-    views = pixels.transpose(2, 0, 3, 1, 4).reshape(NUM_VIEWS, H, W, 3)  # (row·12 + col, y, x, rgb)
-    return _to_uint8(views)
+    return headings, tan_pitch
+
+
+def _as_views(pixels: np.ndarray, cfg: RenderConfig) -> np.ndarray:
+    """(12·W, 3·H, ...) column-major pixels → (36, H, W, ...) views, index ``12·row + col``."""
+    W, H = cfg.view_width, cfg.view_height
+    tail = pixels.shape[2:]
+    pixels = pixels.reshape(VIEWS_PER_ROW, W, VIEW_ROWS, H, *tail)  # (col, x, row, y, ...)
+    order = (2, 0, 3, 1, *range(4, 4 + len(tail)))
+    return pixels.transpose(order).reshape(NUM_VIEWS, H, W, *tail)  # (row·12 + col, y, x, ...)
+
+
+def render_views(scene: _Scene, vp: Viewpoint, cfg: RenderConfig) -> np.ndarray:
+    """The 36 discrete views of ``vp``: uint8 (36, H, W, 3), index ``12·row + col``."""
+    headings, tan_pitch = _view_rays(cfg)
+    return _to_uint8(_as_views(cast(scene, (vp.x, vp.y), headings, tan_pitch), cfg))
+
+
+def view_landmark_ids(scene: _Scene, vp: Viewpoint, cfg: RenderConfig) -> np.ndarray:
+    """Per pixel of each of the 36 views of ``vp``, the landmark it shows (-1: none): int (36, H, W)."""
+    headings, tan_pitch = _view_rays(cfg)
+    return _as_views(landmark_ids(scene, (vp.x, vp.y), headings, tan_pitch), cfg)
 
 
 def render_skybox(scene: _Scene, vp: Viewpoint, cfg: RenderConfig) -> np.ndarray:

@@ -66,7 +66,7 @@ def test_tiny_episodes_ids_goals_and_crops(tmp_path):
     ("bad_view", "must be a view index 0-35"),
     ("bad_obj_id", "'objId' must be an integer object id"),
     ("duplicate", "11_7 repeats item #0"),
-    ("off_graph_goal", "goal viewpoint gZZ is not an included viewpoint"),
+    ("off_graph_goal", "object 8 of scan grid is visible only from viewpoints off the navigation graph (gZZ)"),
 ])
 def test_bad_input_is_refused_naming_file_and_item(tmp_path, case, expected):
     def boxes(b):
@@ -79,7 +79,7 @@ def test_bad_input_is_refused_naming_file_and_item(tmp_path, case, expected):
         elif case == "bad_view":
             b["grid_g00"]["8"]["visible_pos"] = [36]
         elif case == "off_graph_goal":
-            b["grid_gZZ"] = {"8": {"name": "sofa", "visible_pos": [3], "bbox2d": [[1, 1, 2, 2]]}}
+            b["grid_gZZ"] = b.pop("grid_g00")
 
     def items(i):
         if case == "visible_nowhere":
