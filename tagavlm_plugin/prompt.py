@@ -84,8 +84,8 @@ release), byte for byte: the released weights were trained on it. Their template
 ``<|im_start|>system`` header into the text itself; :func:`chatml` adds it, so the whole prompt is
 the same bytes. It is data (what the checkpoint saw), not our wording; see ``docs/FIDELITY.md``."""
 
-_RESERVED_STRINGS = (IMAGE_PLACEHOLDER, IM_START, IM_END, ENDOFTEXT)
-"""Strings that must never appear inside an instruction (they would add images or turns)."""
+RESERVED_STRINGS = (IMAGE_PLACEHOLDER, IM_START, IM_END, ENDOFTEXT)
+"""Strings that must never appear inside an instruction or a system prompt (they would add images or turns)."""
 
 Layout = Literal["interleaved", "images_first"]
 ActionSpace = Literal["global", "local"]
@@ -130,12 +130,18 @@ class PromptConfig:
             raise ValueError(f"PromptConfig.node_order: {self.node_order!r} is not one of {list(_NODE_ORDERS)}")
         if not isinstance(self.normalise_instruction, bool):
             raise ValueError(f"PromptConfig.normalise_instruction: expected a bool, got {self.normalise_instruction!r}")
-        if self.system_prompt is not None:
-            if not isinstance(self.system_prompt, str) or not self.system_prompt.strip():
-                raise ValueError("PromptConfig.system_prompt: must be a non-empty string or null")
-            for reserved in _RESERVED_STRINGS:
-                if reserved in self.system_prompt:
-                    raise ValueError(f"PromptConfig.system_prompt: must not contain {reserved!r}")
+        check_system_prompt(self.system_prompt, "PromptConfig.system_prompt")
+
+
+def check_system_prompt(value: object, field: str) -> None:
+    """ValueError naming ``field`` unless ``value`` is None or a non-empty string free of reserved strings."""
+    if value is None:
+        return
+    if not isinstance(value, str) or not value.strip():
+        raise ValueError(f"{field}: must be a non-empty string or null")
+    for reserved in RESERVED_STRINGS:
+        if reserved in value:
+            raise ValueError(f"{field}: must not contain {reserved!r}")
 
 
 @dataclass(frozen=True)
@@ -306,12 +312,13 @@ def _text_map(nodes: list[PromptNode], topo_map: TopoMap) -> str:
     return "map:{" + "; ".join(sentences) + "}"
 
 
-def _check_instruction(instruction: str, normalise: bool = True) -> str:
+def check_instruction(instruction: str, normalise: bool = True, where: str = "build_prompt") -> str:
+    """The instruction as it goes into a prompt (one line unless ``normalise`` is False); errors name ``where``."""
     if not isinstance(instruction, str):
-        raise TypeError(f"build_prompt: instruction must be a str, got {type(instruction).__name__}")
-    for reserved in _RESERVED_STRINGS:
+        raise TypeError(f"{where}: instruction must be a str, got {type(instruction).__name__}")
+    for reserved in RESERVED_STRINGS:
         if reserved in instruction:
-            raise ValueError(f"build_prompt: instruction contains the reserved string {reserved!r}")
+            raise ValueError(f"{where}: instruction contains the reserved string {reserved!r}")
     # R2R instructions carry stray newlines and spaces; one line keeps the prompt stable.
     return " ".join(instruction.split()) if normalise else instruction
 
@@ -319,7 +326,7 @@ def _check_instruction(instruction: str, normalise: bool = True) -> str:
 def build_prompt(instruction: str, topo_map: TopoMap, config: PromptConfig | None = None) -> NavPrompt:
     """Build the INP for the map's current state; see the module docstring for the layout."""
     config = config or PromptConfig()
-    instruction = _check_instruction(instruction, config.normalise_instruction)
+    instruction = check_instruction(instruction, config.normalise_instruction)
     current = topo_map.current
     if current is None:
         raise ValueError("build_prompt: the topological map is empty (call TopoMap.update first)")
