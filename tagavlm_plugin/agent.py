@@ -24,9 +24,9 @@ of all: fed back, it would be read as an image placeholder) are never generated.
 
 **Compatibility profile** (``compat: ours | authors``). ``authors`` reproduces the authors'
 evaluation of their released checkpoints; ``ours`` (the default) is this project's behaviour. The
-profile sets every switch of :class:`FidelityOptions` and ``decode`` / ``budget_fallback``; a switch
-set explicitly wins. :meth:`TagaVLMAgentConfig.fidelity_report` names them all (``tagavlm eval``
-writes it to ``run.json`` and ``metrics.json``); ``docs/FIDELITY.md`` explains each.
+profile sets every switch of :class:`FidelityOptions` and ``decode`` / ``budget_fallback`` /
+``max_new_tokens``; a switch set explicitly wins. :meth:`TagaVLMAgentConfig.fidelity_report` names
+them all (``tagavlm eval`` writes it to ``run.json`` and ``metrics.json``); ``docs/FIDELITY.md`` explains each.
 
 **Budget.** At the ``max_decisions``-th decision a move is overridden: ``budget_fallback:
 best_scored`` goes to the visited node where the model gave stop its highest probability (DUET's
@@ -85,6 +85,9 @@ PromptText = Literal["ours", "authors"]
 Vocabulary = Literal["checkpoint", "tokenizer"]
 DistanceSource = Literal["shortest", "floyd"]
 AnswerParsing = Literal["ours", "authors"]
+PixelDType = Literal["model", "float16"]
+AUTHORS_MAX_NEW_TOKENS = 4096
+"""The authors' generation limit (``max_new_tokens`` of their ``infer_llava_nav``); they stop at end-of-turn."""
 ANSWER_DIGITS = "0123456789"
 """Characters of a node index: their tokens are part of valid answers and are never suppressed."""
 
@@ -121,20 +124,23 @@ class FidelityOptions:
     """``generate`` only. ``authors``: "stop" anywhere -> stop, else the first number of the text
     if "node" occurs (fewer than 3 digits, a node index, not the node stood on), anything else ->
     stop; ``ours``: the first well-formed ``<stop>`` / ``<node>i</node>`` in the action space."""
+    pixel_dtype: PixelDType | None = None
+    """``float16``: pixel values rounded to float16 before the vision tower (then cast to the model's
+    dtype), as the authors' processor casts them in any model dtype; ``model``: the model's dtype."""
 
 
 PROFILES: dict[str, dict[str, Any]] = {
     "ours": {"prompt_text": "ours", "node_order": "visit", "decode_star_bias": False,
              "vocabulary": "checkpoint", "distances": "shortest", "fp16_distances": False,
-             "pool_single_image": True, "answer_parsing": "ours",
-             "decode": "constrained", "budget_fallback": "best_scored"},
+             "pool_single_image": True, "answer_parsing": "ours", "pixel_dtype": "model",
+             "decode": "constrained", "budget_fallback": "best_scored", "max_new_tokens": 16},
     "authors": {"prompt_text": "authors", "node_order": "first_observation", "decode_star_bias": True,
                 "vocabulary": "tokenizer", "distances": "floyd", "fp16_distances": True,
-                "pool_single_image": False, "answer_parsing": "authors",
-                "decode": "generate", "budget_fallback": "authors"},
+                "pool_single_image": False, "answer_parsing": "authors", "pixel_dtype": "float16",
+                "decode": "generate", "budget_fallback": "authors", "max_new_tokens": AUTHORS_MAX_NEW_TOKENS},
 }
-"""Each ``compat`` profile's value for every :class:`FidelityOptions` field plus ``decode`` and
-``budget_fallback``."""
+"""Each ``compat`` profile's value for every :class:`FidelityOptions` field plus ``decode``,
+``budget_fallback`` and ``max_new_tokens``."""
 
 
 @dataclass
@@ -153,7 +159,8 @@ class TagaVLMAgentConfig:
     compat: Compat = "ours"
     """Compatibility profile: ``authors`` reproduces the authors' evaluation (the default of the
     released checkpoints' eval configs), ``ours`` this project's behaviour. Sets every
-    :class:`FidelityOptions` switch, ``decode`` and ``budget_fallback`` not set explicitly."""
+    :class:`FidelityOptions` switch, ``decode``, ``budget_fallback`` and ``max_new_tokens`` not set
+    explicitly."""
     fidelity: FidelityOptions = field(default_factory=FidelityOptions)
     """Single switches of the profile (``docs/FIDELITY.md``); unset ones follow ``compat``."""
     decode: DecodeMode | None = None
@@ -165,8 +172,10 @@ class TagaVLMAgentConfig:
     profile's (``ours``: best_scored, ``authors``: authors)."""
     max_decisions: int = MAX_DECISIONS
     """Decisions per episode (DUET's ``max_action_len``); the fall-back runs at the last one."""
-    max_new_tokens: int = 16
-    """``generate`` only: tokens generated per decision (an answer needs about 6)."""
+    max_new_tokens: int | None = None
+    """``generate`` only: most tokens generated per decision; generation ends earlier at end-of-turn.
+    Unset: the profile's (``ours``: 16, an answer needs about 6; ``authors``: their 4,096, so a
+    model that rambles past 16 tokens is parsed on its whole text, as theirs is)."""
     batch_size: int = 4
     """Prompts per model forward; an ``act_batch`` call is split into chunks of this size."""
     continuation_batch_size: int = 64
@@ -197,6 +206,8 @@ class TagaVLMAgentConfig:
             self.decode = profile["decode"]
         if self.budget_fallback is None:
             self.budget_fallback = profile["budget_fallback"]
+        if self.max_new_tokens is None:
+            self.max_new_tokens = profile["max_new_tokens"]
         default_prompt = PromptConfig()
         for name in ("node_order", "normalise_instruction"):
             if getattr(self.prompt, name) != getattr(default_prompt, name):
@@ -228,7 +239,7 @@ class TagaVLMAgentConfig:
     def fidelity_report(self) -> dict[str, Any]:
         """The profile and the resolved value of every switch (what ``tagavlm eval`` records)."""
         return {"compat": self.compat, "decode": self.decode, "budget_fallback": self.budget_fallback,
-                **dataclasses.asdict(self.fidelity)}
+                "max_new_tokens": self.max_new_tokens, **dataclasses.asdict(self.fidelity)}
 
     def effective_prompt(self) -> PromptConfig:
         """``prompt`` with the profile's prompt switches applied (system text, node order, instruction)."""
@@ -521,7 +532,10 @@ class TagaVLMAgent(NavAgent):
                     chunk = keys[start:start + self.config.vision_batch_size]
                     images = [node_image(self.image_store, scan, spec) for scan, spec in chunk]
                     # pixels: (n, 3, S, S)
-                    pixels = self.processor.image_processor(images).to(self.device, dtype=self.model.dtype)
+                    pixels = self.processor.image_processor(images)
+                    if self.fidelity.pixel_dtype == "float16":
+                        pixels = pixels.to(torch.float16)  # the authors' processor output, in any model dtype
+                    pixels = pixels.to(self.device, dtype=self.model.dtype)
                     encoded.append(self.model.encode_images(pixels, pool=pooled))  # (n, T or T_unpooled, H)
             tokens = torch.cat(encoded)  # (M, T, H)
             for (scan, spec), row in zip(keys, tokens):

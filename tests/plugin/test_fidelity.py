@@ -120,7 +120,7 @@ def prompt_of(agent: TagaVLMAgent):
 
 
 def test_profiles_name_every_switch_and_resolve():
-    names = {f.name for f in dataclasses.fields(FidelityOptions)} | {"decode", "budget_fallback"}
+    names = {f.name for f in dataclasses.fields(FidelityOptions)} | {"decode", "budget_fallback", "max_new_tokens"}
     assert set(PROFILES["ours"]) == set(PROFILES["authors"]) == names
     ours = TagaVLMAgentConfig()
     assert ours.compat == "ours" and ours.decode == "constrained" and ours.budget_fallback == "best_scored"
@@ -515,18 +515,23 @@ def test_end_to_end_authors_walk_with_a_backtrack(released_layout_model):
     assert prompt.valid_targets == {0: None, 1: "A", 3: "C", 4: "X"}  # 2 = B, stood on: stop
 
     # Pixels: A, B, C panoramas then X's views from B then C (observation order), each padded to a
-    # square with 127, resized to 384, scaled and normalised with mean = std = 0.5.
+    # square with 127, resized to 384, scaled and normalised with mean = std = 0.5, then rounded to
+    # float16 as their processor casts them (pixel_dtype: float16; the model runs in float32 here).
     pixels = torch.cat(captured)
+
+    def siglip_pixels(levels) -> torch.Tensor:
+        return torch.tensor([siglip_value(c) for c in levels]).to(torch.float16).to(torch.float32)
+
     assert pixels.shape == (4, 3, SIGLIP_SIZE, SIGLIP_SIZE)
     centre, band = SIGLIP_SIZE // 2, SIGLIP_SIZE // 8
     for k, vp in enumerate(["A", "B", "C"]):
         level = colour(("pano", vp))
-        torch.testing.assert_close(pixels[k, :, centre, centre], torch.tensor([siglip_value(c) for c in level]))
-        torch.testing.assert_close(pixels[k, :, band // 2, centre], torch.full((3,), siglip_value(PAD_LEVEL)))
+        torch.testing.assert_close(pixels[k, :, centre, centre], siglip_pixels(level))
+        torch.testing.assert_close(pixels[k, :, band // 2, centre], siglip_pixels([PAD_LEVEL] * 3))
     left, right = SIGLIP_SIZE // 4, 3 * SIGLIP_SIZE // 4
     for col, observer in ((left, "B"), (right, "C")):
         level = colour(("view", observer, VIEW_INDEX[(observer, "X")]))
-        torch.testing.assert_close(pixels[3, :, centre, col], torch.tensor([siglip_value(c) for c in level]))
+        torch.testing.assert_close(pixels[3, :, centre, col], siglip_pixels(level))
 
     # Distances: FloydGraph by hand (update(A), then C, then B), float32 then float16.
     ab, ac, cx, bx = metres("A", "B"), metres("A", "C"), metres("C", "X"), metres("B", "X")
