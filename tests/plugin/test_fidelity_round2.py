@@ -106,3 +106,21 @@ def test_pixel_dtype_switch(model, pixel_dtype):  # noqa: F811 (the fixture)
     rounded = pixels.to(torch.float16).to(torch.float32)
     assert not torch.equal(rounded, pixels)  # the rounding is visible on these images
     assert torch.equal(seen, rounded if pixel_dtype == "float16" else pixels)
+
+
+# --- FloydGraph = true shortest paths on R2R (docs/FIDELITY.md row 5) -------------------------------
+
+
+def test_floyd_graph_equals_shortest_paths_on_r2r_val_unseen(data_dir):
+    """Every map state of the ground-truth walks of the whole split, and of the random baseline's
+    walks on the first 300 episodes (``benchmarks/floyd_r2r.py`` runs all of them for the doc)."""
+    from benchmarks.floyd_r2r import RANDOM_MOVES, compare
+    from harness_adapters.builtin.episodes import load_episodes_file, split_file
+
+    episodes = load_episodes_file(split_file(data_dir, "val_unseen"))
+    truth = compare(str(data_dir), "val_unseen", "ground_truth")
+    assert truth.episodes == len(episodes) and truth.states == sum(len(ep["path"]) for ep in episodes)
+    assert truth.states_differing == 0 and truth.max_abs_difference_m < 1e-9
+    walked = compare(str(data_dir), "val_unseen", "random", max_episodes=300)
+    assert walked.episodes == 300 and 300 < walked.states <= 300 * (RANDOM_MOVES + 1)
+    assert walked.states_differing == 0 and walked.max_abs_difference_m < 1e-9
