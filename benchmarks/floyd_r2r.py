@@ -7,13 +7,16 @@ observation's candidates) and compares ``floyd_distance_matrix`` (DUET's ``Floyd
 ``distance_matrix`` (true shortest paths through visited nodes) over the prompt's nodes.
 
     PYTHONPATH=. python benchmarks/floyd_r2r.py --data-dir ../shared/data --split val_unseen
+    PYTHONPATH=. python benchmarks/floyd_r2r.py --quick   # a tiny synthetic world instead of R2R (CI)
 """
 from __future__ import annotations
 
 import argparse
 import json
+import tempfile
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -28,6 +31,8 @@ WALKERS = ("ground_truth", "random")
 RANDOM_SEED = 0
 RANDOM_MOVES = MAX_DECISIONS - 1
 """The random walker moves until the decision budget (longer walks, more map states)."""
+QUICK_WORLD = {"seen_houses": 1, "unseen_houses": 1, "train_paths_per_house": 1, "val_paths_per_house": 2}
+"""``--quick``: a synthetic world laid out like R2R (connectivity + annotations, no images)."""
 
 
 @dataclass
@@ -98,9 +103,16 @@ def main() -> None:
     parser.add_argument("--data-dir", default="../shared/data")
     parser.add_argument("--split", default="val_unseen")
     parser.add_argument("--max-episodes", type=int, default=None)
+    parser.add_argument("--quick", action="store_true", help="a tiny synthetic world (no R2R data needed)")
     args = parser.parse_args()
-    for walker in WALKERS:
-        print(json.dumps(asdict(compare(args.data_dir, args.split, walker, args.max_episodes))), flush=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        data_dir = args.data_dir
+        if args.quick:
+            from harness_adapters.synthetic.world import WorldConfig, generate_world
+
+            data_dir = str(generate_world(Path(tmp) / "world", WorldConfig(**QUICK_WORLD), images=False).root)
+        for walker in WALKERS:
+            print(json.dumps(asdict(compare(data_dir, args.split, walker, args.max_episodes))), flush=True)
 
 
 if __name__ == "__main__":

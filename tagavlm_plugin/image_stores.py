@@ -29,6 +29,7 @@ import json
 import math
 import os
 import struct
+import sys
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -53,6 +54,10 @@ SKYBOX_SUBDIR = "matterport_skybox_images"
 
 SKYBOX_SUFFIX = "_skybox_small.jpg"
 """File name suffix of the small skybox strip (``{vp}_skybox_small.jpg``)."""
+
+SKYBOX_CROPPED_SUFFIX = "_skybox_small_cropped.jpg"
+"""The authors' panorama file (``{vp}_skybox_small_cropped.jpg``): their agent reads it, their crop is
+not released; :class:`SkyboxPanoramaStore` uses such a file as-is when it is there."""
 
 SKYBOX_FACES = 6
 """MatterSim's ``downsize_skybox.py`` puts the six cube faces side by side: up, the four sides
@@ -255,8 +260,11 @@ class SkyboxPanoramaStore(ImageStore):
 
     The file holds the six cube faces side by side (``SKYBOX_FACES``); by default the panorama is
     cropped to the four side faces, the 360° view around the horizon, because the up and down
-    faces (ceiling, floor) cost image area and carry little for navigation. Discrete views are not
-    part of the skybox layout; they are delegated to ``views``.
+    faces (ceiling, floor) cost image area and carry little for navigation. That crop is our
+    reconstruction of the authors' ``{vp}_skybox_small_cropped.jpg`` files (their crop is not
+    released): where such a file is there it is the panorama, used as-is (``faces`` does not apply).
+    The first panorama read from each of the two sources prints one line to stderr naming it.
+    Discrete views are not part of the skybox layout; they are delegated to ``views``.
     """
 
     def __init__(self, root: str | os.PathLike, views: ImageStore | None = None,
@@ -266,16 +274,37 @@ class SkyboxPanoramaStore(ImageStore):
         self.root = Path(root)
         self.views = views
         self.faces: SkyboxFaces = faces
+        self._announced: set[bool] = set()  # no lock: the store is pickled for DataLoader workers
         if not self.root.is_dir():
             raise FileNotFoundError(f"skybox folder not found: {self.root}")
 
     def panorama_path(self, scan: str, viewpoint: str) -> Path:
-        return self.root / scan / SKYBOX_SUBDIR / f"{viewpoint}{SKYBOX_SUFFIX}"
+        """The authors' ``_cropped`` file when it is there, else the skybox strip."""
+        folder = self.root / scan / SKYBOX_SUBDIR
+        cropped = folder / f"{viewpoint}{SKYBOX_CROPPED_SUFFIX}"
+        return cropped if cropped.is_file() else folder / f"{viewpoint}{SKYBOX_SUFFIX}"
+
+    def _announce(self, cropped: bool) -> None:
+        """One stderr line the first time each panorama source is used (once per run and source; a
+        DataLoader worker, which gets a copy, prints its own)."""
+        if cropped in self._announced:
+            return
+        self._announced.add(cropped)
+        if cropped:
+            source = f"the authors' {{vp}}{SKYBOX_CROPPED_SUFFIX} files, used as-is"
+        elif self.faces == "sides":
+            source = (f"{{vp}}{SKYBOX_SUFFIX} strips cropped to the 4 side faces (skybox_faces: sides, "
+                      "our reconstruction of the authors' crop)")
+        else:
+            source = f"{{vp}}{SKYBOX_SUFFIX} strips, all 6 faces (skybox_faces: all)"
+        print(f"tagavlm: panoramas from {self.root}: {source}", file=sys.stderr, flush=True)
 
     def panorama(self, scan: str, viewpoint: str) -> Image.Image:
         path = self.panorama_path(scan, viewpoint)
         strip = open_rgb(path)
-        if self.faces == "all":
+        cropped = path.name.endswith(SKYBOX_CROPPED_SUFFIX)
+        self._announce(cropped)
+        if cropped or self.faces == "all":
             return strip
         face = strip.width // SKYBOX_FACES
         if face < 1 or strip.width != SKYBOX_FACES * face:
@@ -573,7 +602,8 @@ class ImageStoreConfig:
     skybox_root: Path | None = None
     """For ``hdf5`` / ``views``: read panoramas from this skybox root instead of stitching them."""
     skybox_faces: SkyboxFaces = "sides"
-    """Skybox panoramas: ``sides`` crops the six-face strip to its four side faces; ``all`` keeps it."""
+    """Skybox panoramas: ``sides`` crops the six-face strip to its four side faces; ``all`` keeps it.
+    An authors' ``{vp}_skybox_small_cropped.jpg`` next to the strip is used as-is instead."""
     ext: str = "jpg"
     """File extension of view folders."""
     channel_order: ChannelOrder = "rgb"

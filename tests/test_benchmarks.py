@@ -24,7 +24,8 @@ BENCHMARKS = sorted((REPO_ROOT / "benchmarks").glob("*.py"))
 QUICK_TIMEOUT_S = 900
 """Generous: a shared 2-core CI machine runs the gpu_check smoke (four processes) in minutes."""
 KNOWN_BENCHMARKS = {
-    "agent_step.py", "demo_training.py", "gpu_check.py", "harness.py", "rendering.py", "star_attention.py",
+    "agent_step.py", "demo_training.py", "floyd_r2r.py", "gpu_check.py", "harness.py", "rendering.py",
+    "star_attention.py",
 }
 GPU_CHECK_SECTIONS = {"attention", "agent", "train", "fsdp", "render"}
 README_05B_DDP_GB = (9.6, 0.37, 0.25)

@@ -12,6 +12,7 @@ from PIL import Image
 from tagavlm_plugin.config_utils import ConfigError, from_dict
 from tagavlm_plugin.constants import HORIZON_ROW, NUM_VIEWS, VIEWS_PER_ROW
 from tagavlm_plugin.image_stores import (
+    SKYBOX_CROPPED_SUFFIX,
     SKYBOX_FACES,
     SKYBOX_SUBDIR,
     SKYBOX_SUFFIX,
@@ -146,6 +147,29 @@ def test_skybox_reads_panorama_and_delegates_views(tmp_path):
         alone.view(SCAN, VP, 0)
     with_views = SkyboxPanoramaStore(sky, views=ViewFolderStore(write_view_folder(tmp_path / "v"), ext="png"))
     assert with_views.view(SCAN, VP, 3).getpixel((0, 0)) == view_colour(3)
+
+
+@pytest.mark.parametrize("faces", ["sides", "all"])
+def test_skybox_uses_the_authors_cropped_file_as_is_and_names_the_source_once(tmp_path, capsys, faces):
+    """Issue 29 §4: ``{vp}_skybox_small_cropped.jpg`` wins over the strip and is not cropped again
+    (whatever ``faces``); each source used prints one stderr line, once per store."""
+    sky = write_skybox(tmp_path / "sky")
+    write_skybox(sky, "plain")
+    theirs = Image.new("RGB", (3 * FACE, FACE), (90, 140, 30))  # not 6 faces: a crop would fail
+    theirs.save(sky / SCAN / SKYBOX_SUBDIR / f"{VP}{SKYBOX_CROPPED_SUFFIX}", quality=100)
+    store = SkyboxPanoramaStore(sky, faces=faces)
+    assert store.panorama_path(SCAN, VP).name == f"{VP}{SKYBOX_CROPPED_SUFFIX}"
+    assert store.panorama_path(SCAN, "plain").name == f"plain{SKYBOX_SUFFIX}"
+    for _ in range(2):
+        pano = np.asarray(store.panorama(SCAN, VP), int)
+        assert pano.shape == (FACE, 3 * FACE, 3) and np.abs(pano[FACE // 2, FACE] - (90, 140, 30)).max() <= 8
+    assert store.panorama(SCAN, "plain").size == ((4 if faces == "sides" else SKYBOX_FACES) * FACE, FACE)
+    store.panorama(SCAN, "plain")
+    assert pickle.loads(pickle.dumps(store)).panorama(SCAN, VP).size == (3 * FACE, FACE)  # DataLoader workers
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 2 and all(line.startswith(f"tagavlm: panoramas from {sky}: ") for line in lines)
+    assert f"{SKYBOX_CROPPED_SUFFIX} files, used as-is" in lines[0]
+    assert f"skybox_faces: {faces}" in lines[1] and SKYBOX_SUFFIX in lines[1]
 
 
 def test_compose_side_by_side_resizes_to_common_height():
