@@ -51,6 +51,18 @@ def read_json_file(path: str | os.PathLike, what: str, error: type[Exception] = 
         return json.loads(text)
     except json.JSONDecodeError as exc:
         raise error(f"{path}: not valid JSON ({what}: {exc})") from None
+    except RecursionError:
+        raise error(f"{path}: JSON nested too deeply to read ({what}; no data file of this project nests "
+                    "more than a few levels)") from None
+
+
+def parse_json_line(line: str | bytes) -> object:
+    """One JSON record of a ``.jsonl`` file; ``ValueError`` for anything that is not one (invalid
+    JSON, or nested too deeply for the parser: a ``RecursionError`` there is a bad line, not a bug)."""
+    try:
+        return json.loads(line)
+    except RecursionError:
+        raise ValueError("JSON nested too deeply") from None
 
 
 def _own_roots() -> tuple[Path, ...]:

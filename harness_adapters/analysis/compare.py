@@ -37,8 +37,10 @@ from typing import Any
 import numpy as np
 
 from harness_adapters.builtin.evaluate import RESULTS_FILE, RUN_FILE
-from harness_adapters.builtin.metrics import PERCENT, aggregate, episode_metrics
+from harness_adapters.builtin.metrics import EPISODE_METRIC_KEYS, PERCENT, aggregate, episode_metrics
+from harness_adapters.builtin.submission import SubmissionError, check_walk
 from tagavlm_plugin.config_utils import ConfigError
+from tagavlm_plugin.errors import parse_json_line, read_json_file, read_text_file
 
 MAPGPT_CASE_PREFIX = "case_InstrID_"
 """MapGPT's ``BaseAgent.test`` saves one ``case_InstrID_{instr_id}.json`` per episode with ``--save_pred``."""
@@ -61,11 +63,20 @@ MCNEMAR_EXACT_BELOW = 25
 is poor for small counts); otherwise chi-square with continuity correction."""
 RESAMPLE_CHUNK = 2_000
 """Bootstrap resamples drawn per block (bounds memory at ``chunk x paths`` floats)."""
+MAX_RESAMPLES = 1_000_000
+"""Most bootstrap resamples ``--resamples`` takes (time grows linearly: ~2 min per million on val_unseen)."""
+MARKDOWN_MIN_WIDTH = 4
+"""Narrowest Markdown table column: its separator cell is then at least ``---:`` (GitHub-style
+Markdown rejects a table whose separator cell is a bare ``:``)."""
 MISSING_SHOWN = 5
 """Missing episode ids named in a refusal (then "...")."""
 P_VALUE_FLOOR = 1e-300
 """Below this a p-value is printed as ``<1e-300`` (the chi-square tail underflows to 0 near 1e-308)."""
 OUTPUT_FILES = {"json": "compare.json", "markdown": "compare.md", "png": "compare.png"}
+RESCORE_REL_TOL = 1e-9
+RESCORE_ABS_TOL = 1e-9
+"""A run's stored metric and the one rescored from its trajectory must agree to this (the same code
+computes both, so they agree exactly unless the record was edited or the data differ)."""
 
 
 @dataclass
@@ -140,33 +151,65 @@ def path_of(instr_id: str) -> str:
     return instr_id.rsplit("_", 1)[0]
 
 
-def bootstrap_draws(n_groups: int, resamples: int, seed: int) -> np.ndarray:
-    """``(resamples, n_groups)`` counts: how often each group is drawn in each resample of ``n_groups``
-    groups with replacement. Drawn once per split, so every agent and metric sees the same resamples."""
-    if n_groups < 1:
-        raise ValueError("the bootstrap needs at least one path")
+@dataclass(frozen=True)
+class Resamples:
+    """The seeded path resamples of one split, drawn block by block (:data:`RESAMPLE_CHUNK` rows at a
+    time), so memory stays at ``chunk x paths`` whatever ``resamples`` is. Every call of
+    :meth:`blocks` draws the same rows, so every agent and metric sees the same resamples, equal to
+    :func:`bootstrap_draws`'s matrix."""
+
+    n_groups: int
+    resamples: int
+    seed: int
+
+    def __post_init__(self) -> None:
+        if self.n_groups < 1:
+            raise ValueError("the bootstrap needs at least one path")
+        check_resamples(self.resamples)
+
+    def blocks(self):
+        rng = np.random.default_rng(self.seed)
+        p = np.full(self.n_groups, 1.0 / self.n_groups)
+        for start in range(0, self.resamples, RESAMPLE_CHUNK):
+            size = min(RESAMPLE_CHUNK, self.resamples - start)
+            yield rng.multinomial(self.n_groups, p, size=size).astype(np.float64)
+
+
+def check_resamples(resamples: int) -> int:
+    """``resamples`` when within ``1..MAX_RESAMPLES``, else ValueError saying why."""
     if resamples < 1:
         raise ValueError(f"resamples: must be >= 1, got {resamples}")
-    rng = np.random.default_rng(seed)
-    return rng.multinomial(n_groups, np.full(n_groups, 1.0 / n_groups), size=resamples).astype(np.float64)
+    if resamples > MAX_RESAMPLES:
+        raise ValueError(f"resamples: at most {MAX_RESAMPLES:,}, got {resamples:,} (each resample draws every "
+                         "path, about 2 minutes per million on val_unseen; beyond 10^5 the interval's Monte-Carlo "
+                         "error is already below 0.05 points)")
+    return resamples
 
 
-def paired_interval(diffs: np.ndarray, groups: np.ndarray, draws: np.ndarray,
+def bootstrap_draws(n_groups: int, resamples: int, seed: int) -> np.ndarray:
+    """``(resamples, n_groups)`` counts: how often each group is drawn in each resample of ``n_groups``
+    groups with replacement (the rows of :class:`Resamples`, as one matrix)."""
+    return np.concatenate(list(Resamples(n_groups, resamples, seed).blocks()))
+
+
+def paired_interval(diffs: np.ndarray, groups: np.ndarray, draws: "np.ndarray | Resamples",
                     confidence: float = CONFIDENCE) -> tuple[float, float, float]:
     """Mean of ``diffs`` and its percentile bootstrap interval, resampling whole groups.
 
-    ``groups[i]`` in ``0..G-1`` is episode ``i``'s path; ``draws`` comes from :func:`bootstrap_draws`
-    with ``G`` groups. A resample's statistic is the mean over the episodes of the drawn paths
-    (a path drawn twice counts twice), i.e. ``sum(count * path_sum) / sum(count * path_size)``.
+    ``groups[i]`` in ``0..G-1`` is episode ``i``'s path; ``draws`` is :class:`Resamples` (or the
+    matrix of :func:`bootstrap_draws`) with ``G`` groups. A resample's statistic is the mean over
+    the episodes of the drawn paths (a path drawn twice counts twice), i.e.
+    ``sum(count * path_sum) / sum(count * path_size)``.
     """
     diffs = np.asarray(diffs, dtype=np.float64)
-    n_groups = draws.shape[1]
+    if isinstance(draws, Resamples):
+        n_groups, blocks = draws.n_groups, draws.blocks()
+    else:
+        n_groups = draws.shape[1]
+        blocks = (draws[i:i + RESAMPLE_CHUNK] for i in range(0, draws.shape[0], RESAMPLE_CHUNK))
     sums = np.bincount(groups, weights=diffs, minlength=n_groups)
     sizes = np.bincount(groups, minlength=n_groups).astype(np.float64)
-    stats = np.concatenate([
-        (draws[i:i + RESAMPLE_CHUNK] @ sums) / (draws[i:i + RESAMPLE_CHUNK] @ sizes)
-        for i in range(0, draws.shape[0], RESAMPLE_CHUNK)
-    ])
+    stats = np.concatenate([(block @ sums) / (block @ sizes) for block in blocks])
     tail = (1.0 - confidence) / 2.0
     low, high = np.quantile(stats, [tail, 1.0 - tail])
     return float(diffs.mean()), float(low), float(high)
@@ -190,40 +233,115 @@ def mcnemar(reference_success: Sequence[float], agent_success: Sequence[float]) 
 
 # --------------------------------------------------------------------------- reading inputs
 def _read_json(path: Path) -> Any:
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise ConfigError(f"{path}: not valid JSON ({exc})") from None
+    return read_json_file(path, "predictions or run record", ConfigError)
 
 
-def _read_run(path: Path) -> tuple[str | None, str | None, dict[str, dict[str, float]]]:
-    """(agent, split, episodes) of our run folder or ``results.jsonl``."""
+@dataclass
+class _RunRecords:
+    """What :func:`_read_run` found in one of our run folders (or a bare ``results.jsonl``)."""
+
+    agent: str | None
+    split: str | None
+    data_dir: Path | None
+    """The run's ``run.json`` ``data_dir`` (where its trajectories can be rescored)."""
+    results: Path
+    trajectories: dict[str, list[list[str]]]
+    """``instr_id`` -> DUET's nested trajectory, for records that carry one (rescored)."""
+    stored: dict[str, dict[str, float]]
+    """``instr_id`` -> the record's stored ``metrics``."""
+    lines: dict[str, int]
+
+
+def _check_metrics(where: str, metrics: object) -> dict[str, float]:
+    """A record's stored per-episode metrics: every key the table needs, each a finite number."""
+    if not isinstance(metrics, dict):
+        raise ConfigError(f"{where}: 'metrics' must be an object, got {type(metrics).__name__}")
+    for key in EPISODE_METRIC_KEYS:
+        if key not in metrics:
+            raise ConfigError(f"{where}: 'metrics' has no {key!r}")
+        value = metrics[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ConfigError(f"{where}: metric {key!r} must be a finite number, got {value!r}")
+    return metrics
+
+
+def _is_nested_trajectory(trajectory: object) -> bool:
+    return isinstance(trajectory, list) and bool(trajectory) and all(
+        isinstance(step, list) and all(isinstance(v, str) for v in step) for step in trajectory)
+
+
+def _read_run(path: Path) -> _RunRecords:
+    """Our run folder or ``results.jsonl``: every record checked (a string ``instr_id`` given once,
+    a DUET-style trajectory or finite stored metrics); never repaired (read-only, unlike
+    ``evaluate.read_results``, which trims the torn last line of a run still writing)."""
     results = path / RESULTS_FILE if path.is_dir() else path
     run_file = results.parent / RUN_FILE
-    agent = split = None
+    agent = split = data_dir = None
     if run_file.is_file():
         run = _read_json(run_file)
-        agent, split = run.get("agent"), run.get("split")
+        if not isinstance(run, dict):
+            raise ConfigError(f"{run_file}: expected a JSON object (a tagavlm eval run record), "
+                              f"got {type(run).__name__}")
+        agent, split, data_dir = run.get("agent"), run.get("split"), run.get("data_dir")
+        for key, value in (("agent", agent), ("split", split), ("data_dir", data_dir)):
+            if value is not None and not isinstance(value, str):
+                raise ConfigError(f"{run_file}: {key!r} must be a string, got {value!r}")
     if not results.is_file():
         raise ConfigError(f"{path}: no {RESULTS_FILE} (not a run folder of tagavlm eval)")
-    # Read-only (evaluate.read_results would trim a torn last line of a run still writing).
-    episodes = {}
-    for n, line in enumerate(results.read_text(encoding="utf-8").splitlines(), start=1):
+    records = _RunRecords(agent, split, Path(data_dir) if data_dir else None, results, {}, {}, {})
+    for n, line in enumerate(read_text_file(results, "run results", ConfigError).splitlines(), start=1):
         if not line.strip():
             continue
         try:
-            record = json.loads(line)
-        except json.JSONDecodeError:
+            record = parse_json_line(line)
+        except ValueError:
             raise ConfigError(f"{results}: line {n} is not valid JSON") from None
         if not isinstance(record, dict) or "instr_id" not in record:
             raise ConfigError(f"{results}: line {n} is not a result record (no instr_id)")
+        instr_id = record["instr_id"]
+        if not isinstance(instr_id, str):
+            raise ConfigError(f"{results}: line {n}: instr_id must be a string like '4332_0', got {instr_id!r}")
+        where = f"{results}: line {n} (instr_id {instr_id})"
+        if instr_id in records.lines:
+            raise ConfigError(f"{where}: instr_id repeats line {records.lines[instr_id]} (a run records each "
+                              "episode once)")
+        records.lines[instr_id] = n
         if "metrics" not in record:
-            raise ConfigError(f"{results}: episode {record['instr_id']} has no metrics "
+            raise ConfigError(f"{results}: episode {instr_id} has no metrics "
                               "(a split without ground truth cannot be compared)")
-        episodes.setdefault(record["instr_id"], record["metrics"])
-    if not episodes:
+        records.stored[instr_id] = _check_metrics(where, record["metrics"])
+        if "trajectory" in record:
+            if not _is_nested_trajectory(record["trajectory"]):
+                raise ConfigError(f"{where}: trajectory must be [[start], [viewpoints...], ...]")
+            records.trajectories[instr_id] = record["trajectory"]
+    if not records.lines:
         raise ConfigError(f"{results}: no episodes")
-    return agent, split, episodes
+    return records
+
+
+def _run_episodes(path: Path, records: _RunRecords, split: str, scorer: "Scorer") -> dict[str, dict[str, float]]:
+    """A run's per-episode metrics, rescored from the trajectories (the default wherever a record has
+    one): a stored value that differs from its trajectory's is refused naming the line, so an edited
+    or forged ``results.jsonl`` cannot enter a comparison."""
+    if not records.trajectories:
+        return records.stored
+    if scorer.data_dir is None:
+        if records.data_dir is None or not records.data_dir.is_dir():
+            where = f"its run.json names {records.data_dir}, not found" if records.data_dir else "no run.json names it"
+            raise ConfigError(f"{path}: --data-dir is needed to rescore its trajectories against the {split} "
+                              f"ground truth ({where})")
+        scorer = Scorer(records.data_dir)
+    rescored = scorer.score(split, records.results, records.trajectories)
+    episodes = dict(records.stored)
+    for instr_id, metrics in rescored.items():
+        stored = records.stored[instr_id]
+        for key in EPISODE_METRIC_KEYS:
+            if not math.isclose(stored[key], metrics[key], rel_tol=RESCORE_REL_TOL, abs_tol=RESCORE_ABS_TOL):
+                raise ConfigError(f"{records.results}: line {records.lines[instr_id]} (instr_id {instr_id}): stored "
+                                  f"{key} {stored[key]!r} differs from its trajectory's {metrics[key]!r} (an edited "
+                                  "record, or a run scored on other data: pass the run's --data-dir)")
+        episodes[instr_id] = metrics
+    return episodes
 
 
 def detect_kind(path: Path) -> str:
@@ -292,15 +410,19 @@ class Scorer:
                 raise ConfigError(f"{source}: instr_id {instr_id!r} is not an episode of {split}")
             if "distance" not in item and len(item["path"]) < 2:
                 raise ConfigError(f"{source}: {split} has no ground truth (instr_id {instr_id})")
-            distances = self._connectivity.shortest_distances[item["scan"]]
+            graph = self._connectivity.graph(item["scan"])
             try:
-                out[instr_id] = episode_metrics(distances, trajectory, item["path"])
+                # As the official evaluation: from the episode's start, every hop an edge (no teleports).
+                check_walk([vp for step in trajectory for vp in step], item["path"][0], graph,
+                           f"instr_id {instr_id}", label="path")
+                out[instr_id] = episode_metrics(graph.shortest_distances, trajectory, item["path"])
             except (KeyError, ValueError) as exc:
-                raise ConfigError(f"{source}: instr_id {instr_id}: {exc}") from None
+                raise ConfigError(f"{source}: {exc}" if isinstance(exc, SubmissionError)
+                                  else f"{source}: instr_id {instr_id}: {exc}") from None
         return out
 
     def validate_submission(self, split: str, source: Path, entries: list) -> None:
-        from harness_adapters.builtin.submission import SubmissionError, validate_submission
+        from harness_adapters.builtin.submission import validate_submission
 
         episodes, _ = self._load(split, source)
         try:
@@ -331,14 +453,15 @@ def _trajectories(path: Path, entries: list) -> dict[str, list[list[str]]]:
     for n, entry in enumerate(entries):
         if not isinstance(entry, dict) or "instr_id" not in entry or "trajectory" not in entry:
             raise ConfigError(f"{path}: entry {n} has no instr_id/trajectory")
-        trajectory = entry["trajectory"]
-        if not isinstance(trajectory, list) or not trajectory \
-                or not all(isinstance(step, list) and all(isinstance(v, str) for v in step) for step in trajectory):
-            raise ConfigError(f"{path}: entry {n} (instr_id {entry['instr_id']}): trajectory must be "
+        instr_id = entry["instr_id"]
+        if not isinstance(instr_id, str):
+            raise ConfigError(f"{path}: entry {n}: instr_id must be a string like '4332_0', got {instr_id!r}")
+        if not _is_nested_trajectory(entry["trajectory"]):
+            raise ConfigError(f"{path}: entry {n} (instr_id {instr_id}): trajectory must be "
                               "[[start], [viewpoints...], ...]")
-        if entry["instr_id"] in out:
-            raise ConfigError(f"{path}: instr_id {entry['instr_id']} appears twice")
-        out[str(entry["instr_id"])] = trajectory
+        if instr_id in out:
+            raise ConfigError(f"{path}: entry {n}: instr_id {instr_id} appears twice")
+        out[instr_id] = entry["trajectory"]
     return out
 
 
@@ -353,19 +476,22 @@ def load_results(path: str | Path, split: str | None = None, data_dir: str | Pat
     kind = detect_kind(path)
     scorer = scorer or Scorer(Path(data_dir) if data_dir is not None else None)
     if kind == "run":
-        agent, run_split, episodes = _read_run(path)
+        records = _read_run(path)
+        run_split = records.split
         if split is not None and run_split is not None and run_split != split:
             raise ConfigError(f"{path}: a run on {run_split}, not on --split {split}")
         run_split = run_split or split
         if run_split is None:
             raise ConfigError(f"{path}: no {RUN_FILE} next to it says the split; pass --split")
-        default_name = agent or path.stem
-        return AgentResults(name or default_name, run_split, path, kind, episodes)
+        episodes = _run_episodes(path, records, run_split, scorer)
+        return AgentResults(name or records.agent or path.stem, run_split, path, kind, episodes)
     file_split = _split_from_name(path) if kind == "duet" or kind == "submission" else None
     split = split or file_split
     if split is None:
         raise ConfigError(f"{path}: the split is not in the file name; pass --split")
     entries = _entries(path, kind)
+    if not isinstance(entries, list) or not entries:
+        raise ConfigError(f"{path}: expected a non-empty JSON list of predictions")
     if kind == "submission":
         scorer.validate_submission(split, path, entries)
         trajectories = {e["instr_id"]: _nested_from_triples(e["trajectory"]) for e in entries}
@@ -422,7 +548,7 @@ def compare_split(agents: Sequence[AgentResults], reference: str, intersect: boo
                              {a.name: table_row([a.episodes[i] for i in ids]) for a in agents}, dropped=dropped)
     path_index: dict[str, int] = {}
     groups = np.array([path_index.setdefault(path_of(i), len(path_index)) for i in ids])
-    draws = bootstrap_draws(len(path_index), resamples, seed)
+    draws = Resamples(len(path_index), resamples, seed)
     ref_values = {key: np.array([ref.episodes[i][key] for i in ids], dtype=np.float64) for _, key in PAIRED_METRICS}
     for agent in agents:
         if agent.name == reference:
@@ -467,7 +593,7 @@ def compare(agents: Sequence[AgentResults], reference: str | None = None, inters
 
 # --------------------------------------------------------------------------- output
 def _markdown(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
-    widths = [max(len(header[i]), *(len(r[i]) for r in rows)) for i in range(len(header))]
+    widths = [max(MARKDOWN_MIN_WIDTH, len(header[i]), *(len(r[i]) for r in rows)) for i in range(len(header))]
 
     def fmt(items: Sequence[str]) -> str:
         cells = [items[0].ljust(widths[0])] + [s.rjust(w) for s, w in zip(items[1:], widths[1:])]

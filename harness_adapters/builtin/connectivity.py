@@ -153,11 +153,16 @@ def read_json_list(path: Path, what: str) -> list:
     return items
 
 
-def _check_viewpoint_entry(path: Path, k: int, item: object, count: int) -> None:
-    """ValueError naming the file, the viewpoint and the field when one entry is malformed."""
+def check_pose_entry(path: Path, k: int, item: object, keys: tuple[str, ...] = ("image_id", "pose")) -> str:
+    """The entry's ``image_id`` once it is an object with a safe id and a pose of 16 finite numbers
+    (and every key of ``keys``); else ValueError naming the file, the viewpoint and the field.
+
+    What every reader of a connectivity file needs (the navigation graph, ``render-views``); the
+    id becomes a file name, so it goes through :func:`is_safe_id`.
+    """
     if not isinstance(item, dict):
         raise ValueError(f"{path}: viewpoint #{k} is a {type(item).__name__}, expected an object")
-    for key in ("image_id", "pose", "included", "unobstructed"):
+    for key in keys:
         if key not in item:
             raise ValueError(f"{path}: viewpoint #{k} has no {key!r}")
     if not is_safe_id(item["image_id"]):
@@ -172,8 +177,26 @@ def _check_viewpoint_entry(path: Path, k: int, item: object, count: int) -> None
     bad = [v for v in pose if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)]
     if bad:
         raise ValueError(f"{where}: 'pose' must hold {POSE_LEN} finite numbers, got {bad[0]!r}")
-    if not isinstance(item["included"], bool):
+    if "included" in item and not isinstance(item["included"], bool):
         raise ValueError(f"{where}: 'included' must be true or false, got {item['included']!r}")
+    return item["image_id"]
+
+
+def check_unique_ids(path: Path, ids: list[str]) -> None:
+    """ValueError naming the file and the id when a viewpoint id appears twice (the graph would
+    merge two viewpoints into one node, with the second's pose and both rows' edges)."""
+    first: dict[str, int] = {}
+    for k, vp in enumerate(ids):
+        if vp in first:
+            raise ValueError(f"{path}: viewpoint #{k}: 'image_id' {vp} repeats viewpoint #{first[vp]} "
+                             "(each viewpoint must appear once)")
+        first[vp] = k
+
+
+def _check_viewpoint_entry(path: Path, k: int, item: object, count: int) -> None:
+    """ValueError naming the file, the viewpoint and the field when one entry is malformed."""
+    check_pose_entry(path, k, item, ("image_id", "pose", "included", "unobstructed"))
+    where = f"{path}: viewpoint {item['image_id']}"
     flags = item["unobstructed"]
     if not isinstance(flags, list):
         raise ValueError(f"{where}: 'unobstructed' must be a list of booleans, got {type(flags).__name__}")
@@ -207,6 +230,7 @@ def load_scan_graph(data_dir: str | Path, scan: str) -> ScanGraph:
     items = read_json_list(path, "viewpoints")
     for k, item in enumerate(items):
         _check_viewpoint_entry(path, k, item, len(items))
+    check_unique_ids(path, [item["image_id"] for item in items])
     _warn_if_asymmetric(path, items)
 
     def translation(item: dict) -> tuple[float, float, float]:

@@ -91,6 +91,16 @@ def _is_number(value: object) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
+def _snaps(heading: float) -> bool:
+    """Whether :func:`snap_heading` (what the simulator does with it) can use ``heading``: validation
+    covers every value the run uses, so 1e308 (finite, but inf in view steps) is refused up front."""
+    try:
+        snap_heading(float(heading))
+    except (OverflowError, ValueError):
+        return False
+    return True
+
+
 def _item_problems(item: object, n: int) -> list[str]:
     """Every problem of one annotation item, each naming the entry and the field."""
     if not isinstance(item, dict):
@@ -118,6 +128,9 @@ def _item_problems(item: object, n: int) -> list[str]:
                             "(a ground-truth path needs a start and a goal)")
     if not _is_number(item["heading"]):
         problems.append(f"{where}: 'heading' must be a finite number, got {item['heading']!r}")
+    elif not _snaps(item["heading"]):
+        problems.append(f"{where}: 'heading' {item['heading']!r} is too large to snap to a view "
+                        "(a heading is an angle in radians)")
     if "distance" in item and not (_is_number(item["distance"]) and item["distance"] >= 0):
         problems.append(f"{where}: 'distance' must be a finite number >= 0, got {item['distance']!r}")
     instructions = item["instructions"]

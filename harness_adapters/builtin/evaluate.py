@@ -40,6 +40,7 @@ from typing import Any
 
 from tagavlm_plugin.config_utils import ConfigError, load_config, to_dict
 from tagavlm_plugin.constants import MAX_DECISIONS
+from tagavlm_plugin.errors import parse_json_line
 
 from .run_folder import check_output_path, open_run_folder
 
@@ -50,6 +51,8 @@ REJECTED_FILE = "results.rejected.jsonl"
 RANK_RESULTS_FILE = "results.rank{rank}.jsonl"
 """Each rank's own records in a sharded run (merged into ``results.jsonl`` by rank 0)."""
 RANK_RESULTS_GLOB = "results.rank*.jsonl"
+RANK_HEADER_KEY = "rank_file_of_run"
+"""A rank file's first line is ``{"rank_file_of_run": <SHA-256 of the run's identity>}``."""
 METRICS_FILE = "metrics.json"
 SUBMISSION_FILE = "submit_{split}.json"
 DEFAULT_OUTPUT_ROOT = Path("runs")
@@ -264,13 +267,14 @@ class ResultsFile:
 
 
 def read_results_file(path: Path, known_ids: set[str] | None = None,
-                      required_keys: tuple[str, ...] = ("instr_id",)) -> ResultsFile:
+                      required_keys: tuple[str, ...] = ("instr_id",), header: str | None = None) -> ResultsFile:
     """Finished episodes of ``results.jsonl`` keyed by ``instr_id``; repairs the file.
 
     A last line cut short by a kill is removed (its episode will be rerun). A broken line
     anywhere else (not JSON, not an object, a missing key of ``required_keys``) is moved to
     ``results.rejected.jsonl`` next to it and its episode is rerun; the good records stay. An
-    ``instr_id`` outside ``known_ids`` means the file belongs to another run: ValueError.
+    ``instr_id`` outside ``known_ids`` means the file belongs to another run: ValueError. With
+    ``header``, a first line that is an object with that key is the file's header (kept, not a record).
     """
     if not path.is_file():
         return ResultsFile({})
@@ -282,7 +286,7 @@ def read_results_file(path: Path, known_ids: set[str] | None = None,
 
     def parse(line: bytes, n: int) -> dict | None:
         try:
-            record = json.loads(line)
+            record = parse_json_line(line)
         except ValueError:
             return None
         if not isinstance(record, dict) or not isinstance(record.get("instr_id"), str):
@@ -294,6 +298,14 @@ def read_results_file(path: Path, known_ids: set[str] | None = None,
     for n, line in enumerate(complete, start=1):
         if not line.strip():
             continue
+        if n == 1 and header is not None and line.lstrip().startswith(b"{"):
+            try:
+                first = parse_json_line(line)
+            except ValueError:
+                first = None
+            if isinstance(first, dict) and header in first:
+                good.append(line)
+                continue
         record = parse(line, n)
         if record is None:
             if n == len(complete) and not remainder.strip():
@@ -393,20 +405,105 @@ def _rank_files(output: Path) -> list[Path]:
     return sorted(output.glob(RANK_RESULTS_GLOB))
 
 
+def run_digest(identity: dict) -> str:
+    """SHA-256 of a run's identity (the ``run.json`` fields :data:`IDENTITY_FIELDS`, fingerprint
+    included): what a rank file's header names, so only this run's rank files are folded in."""
+    return hashlib.sha256(json.dumps(identity, sort_keys=True).encode("utf-8")).hexdigest()
+
+
+def rank_file_header(identity: dict) -> str:
+    """The first line of a ``results.rank{r}.jsonl`` (:data:`RANK_HEADER_KEY`: the run's digest)."""
+    return json.dumps({RANK_HEADER_KEY: run_digest(identity)}) + "\n"
+
+
+def _check_rank_header(path: Path, identity: dict) -> None:
+    """Refuse a rank file that another run wrote (or one without the header a rank writes first)."""
+    with path.open("rb") as fh:
+        first = fh.readline()
+    if not first.endswith(b"\n"):
+        return  # empty, or killed before its header was whole: it holds no record
+    try:
+        header = json.loads(first)
+    except ValueError:
+        header = None
+    theirs = header.get(RANK_HEADER_KEY) if isinstance(header, dict) else None
+    if theirs != run_digest(identity):
+        what = f"run {_short(theirs)}" if isinstance(theirs, str) else "no run identity (no header line)"
+        raise ConfigError(f"{path}: a rank file of another run ({what}; this run is "
+                          f"{_short(run_digest(identity))}); refusing to fold its records in. Delete it to rerun "
+                          "its episodes, or choose another --output")
+
+
+def _check_record(prep: _Prepared, path: Path, record: dict) -> None:
+    """Refuse a finished record unless it is what this run would have written for its trajectory: a
+    walk from the episode's start along graph edges (the submission the same walk) and, on a split
+    with ground truth, metrics equal to those rescored from it. Edited records (failures turned to
+    successes) or records scored on other data are named instead of folded in."""
+    from .submission import SubmissionError, check_walk
+
+    instr_id = record["instr_id"]
+    where = f"{path}: instr_id {instr_id}"
+    item = prep.env.by_instr_id[instr_id]
+    graph = prep.env.connectivity.graph(item["scan"])
+    trajectory, submission = record["trajectory"], record["submission"]
+    try:
+        if not isinstance(trajectory, list) or not all(isinstance(step, list) for step in trajectory):
+            raise SubmissionError("trajectory must be [[start], [viewpoints...], ...]")
+        path_vps = [vp for step in trajectory for vp in step]
+        check_walk(path_vps, item["path"][0], graph, "record", label="trajectory")
+        if not isinstance(submission, list) or \
+                [t[0] if isinstance(t, list) and t else None for t in submission] != path_vps:
+            raise SubmissionError("its submission triples are not the trajectory's viewpoints")
+    except SubmissionError as exc:
+        raise ConfigError(f"{where}: {exc}; delete the line (or the file) to rerun the episode") from None
+    if instr_id not in prep.env.gt_trajs:
+        return
+    try:
+        rescored = _rescore(prep.env, instr_id, trajectory, submission)
+    except (KeyError, ValueError) as exc:
+        raise ConfigError(f"{where}: cannot be rescored ({exc}); delete the line (or the file) to rerun the "
+                          "episode") from None
+    if {key: record.get(key) for key in rescored} != rescored:
+        raise ConfigError(f"{where}: its stored metrics differ from those of its trajectory (an edited record or "
+                          "a run scored on other data); delete the line (or the file) to rerun the episode")
+
+
+def _rescore(env: Any, instr_id: str, trajectory: list, submission: list) -> dict:
+    from .metrics import official_episode_metrics
+
+    scan, gt_path = env.gt_trajs[instr_id]
+    graph = env.connectivity.graph(scan)
+    return {"metrics": env.eval_item(instr_id, trajectory),
+            "official": official_episode_metrics(graph.shortest_distances, graph.is_edge, submission, gt_path)}
+
+
+def _read_checked(prep: _Prepared, path: Path, required: tuple[str, ...], rank_file: bool) -> ResultsFile:
+    """:func:`read_results_file` of ``results.jsonl`` or a rank file, every record re-checked
+    (:func:`_check_record`), a rank file's header first (:func:`_check_rank_header`)."""
+    known = {item["instr_id"] for item in prep.items}
+    if rank_file and path.is_file():
+        _check_rank_header(path, prep.identity)
+    found = read_results_file(path, known, required, header=RANK_HEADER_KEY if rank_file else None)
+    for record in found.done.values():
+        _check_record(prep, path, record)
+    return found
+
+
 def _fold_rank_files(prep: _Prepared, required: tuple[str, ...]) -> dict[str, dict]:
     """Rank 0 at the start of a run: every finished record of ``results.jsonl`` and of the rank files.
 
     Rank files left by an earlier sharded run (finished or killed, any number of ranks) are merged
     into ``results.jsonl`` (split order) and removed, so a run written by N processes resumes with M.
+    Only rank files of this run (their header names its identity) are folded, and every record is
+    re-checked against its trajectory first (:func:`_check_record`).
     """
     results_path = prep.output / RESULTS_FILE
-    known = {item["instr_id"] for item in prep.items}
-    found = read_results_file(results_path, known, required)
+    found = _read_checked(prep, results_path, required, rank_file=False)
     rejected = found.rejected
     done = found.done
     leftovers = _rank_files(prep.output)
     for path in leftovers:
-        part = read_results_file(path, known, required)
+        part = _read_checked(prep, path, required, rank_file=True)
         rejected += part.rejected
         for instr_id, record in part.done.items():
             done.setdefault(instr_id, record)
@@ -503,6 +600,8 @@ def _run_evaluation(cfg: EvalConfig, stream: Any, ctx: Any) -> EvalOutcome:
         label = f"{cfg.agent} {cfg.split}" + (f" rank 0/{ctx.world_size}" if ctx.distributed else "")
 
         def run_shard() -> None:
+            if ctx.distributed:  # rank files name the run they belong to (checked when folded)
+                own_path.write_text(rank_file_header(prep.identity), encoding="utf-8")
             with own_path.open("a", encoding="utf-8") as fh, \
                     tqdm(total=len(prep.items) if not ctx.distributed else len(mine),
                          initial=len(prep.items) - len(todo) if not ctx.distributed else 0,
@@ -522,9 +621,8 @@ def _run_evaluation(cfg: EvalConfig, stream: Any, ctx: Any) -> EvalOutcome:
             return EvalOutcome(output=prep.output, episodes=len(prep.items), newly_run=len(mine), metrics=None)
         results_path = prep.output / RESULTS_FILE
         if ctx.distributed:
-            known = {item["instr_id"] for item in prep.items}
             for path in _rank_files(prep.output):
-                done.update(read_results_file(path, known, required).done)
+                done.update(_read_checked(prep, path, required, rank_file=True).done)
         ordered = [done[item["instr_id"]] for item in prep.items]
         canonical = _results_text(ordered).encode("utf-8")
         if not results_path.is_file() or results_path.read_bytes() != canonical:  # split order, whatever happened

@@ -29,6 +29,9 @@ PERCENT = 100.0
 DUET_KEYS = ("action_steps", "steps", "lengths", "nav_error", "oracle_error", "sr", "oracle_sr", "spl",
              "nDTW", "SDTW", "CLS")
 """Aggregate keys of DUET's ``eval_metrics`` in its order; the last six are percentages."""
+EPISODE_METRIC_KEYS = ("nav_error", "oracle_error", "action_steps", "trajectory_steps", "trajectory_lengths",
+                       "success", "spl", "oracle_success", "nDTW", "SDTW", "CLS")
+"""Keys of :func:`episode_metrics` (one episode's scores), which :func:`aggregate` averages."""
 OFFICIAL_KEYS = ("length", "nav_error", "oracle_error", "steps", "success_rate", "oracle_rate", "spl")
 
 

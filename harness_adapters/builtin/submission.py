@@ -15,7 +15,7 @@ from pathlib import Path
 
 from tagavlm_plugin.errors import read_json_file
 
-from .connectivity import Connectivity
+from .connectivity import Connectivity, ScanGraph
 
 TRIPLE_LEN = 3
 
@@ -46,6 +46,28 @@ def write_submission(path: str | Path, entries: Sequence[dict], episodes: Sequen
 
 def _is_number(value: object) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def check_walk(viewpoints: Sequence[object], start: str, graph: ScanGraph, where: str,
+               label: str = "trajectory") -> None:
+    """Raise :class:`SubmissionError` unless ``viewpoints`` is a trajectory the official R2R evaluation
+    scores: it starts at the episode's ``start``, every entry is an included viewpoint of the scan, and
+    every change of viewpoint is an edge of its navigation graph (no teleports). ``where`` and
+    ``label[k]`` name the entry and the position in messages. Every reader of predictions (the
+    leaderboard validator, ``tagavlm compare``'s four readers, the fold of an eval's records) checks
+    trajectories with this."""
+    if not viewpoints:
+        raise SubmissionError(f"{where}: {label} is empty (it must start at the start viewpoint {start})")
+    prev = None
+    for k, vp in enumerate(viewpoints):
+        at = f"{where}, {label}[{k}]"
+        if not isinstance(vp, str) or vp not in graph:
+            raise SubmissionError(f"{at}: {vp!r} is not an included viewpoint of scan {graph.scan}")
+        if k == 0 and vp != start:
+            raise SubmissionError(f"{at}: trajectory must start at the start viewpoint {start}, got {vp}")
+        if prev is not None and vp != prev and not graph.is_edge(prev, vp):
+            raise SubmissionError(f"{at}: move {prev} -> {vp} is not an edge of the navigation graph")
+        prev = vp
 
 
 def validate_submission(data: object, episodes: Sequence[dict], connectivity: Connectivity,
@@ -82,7 +104,6 @@ def validate_submission(data: object, episodes: Sequence[dict], connectivity: Co
         trajectory = entry["trajectory"]
         if not isinstance(trajectory, list) or not trajectory:
             raise SubmissionError(f"{where}: trajectory must be a non-empty list of [viewpoint, heading, elevation]")
-        prev = None
         for k, triple in enumerate(trajectory):
             at = f"{where}, trajectory[{k}]"
             if not isinstance(triple, (list, tuple)) or len(triple) != TRIPLE_LEN:
@@ -94,11 +115,7 @@ def validate_submission(data: object, episodes: Sequence[dict], connectivity: Co
                 raise SubmissionError(
                     f"{at}: heading and elevation must be finite numbers, got {heading!r}, {elevation!r}"
                 )
-            if k == 0 and vp != item["path"][0]:
-                raise SubmissionError(f"{at}: trajectory must start at the start viewpoint {item['path'][0]}, got {vp}")
-            if prev is not None and vp != prev and not graph.is_edge(prev, vp):
-                raise SubmissionError(f"{at}: move {prev} -> {vp} is not an edge of the navigation graph")
-            prev = vp
+        check_walk([triple[0] for triple in trajectory], item["path"][0], graph, where)
     if require_all:
         for item in episodes:
             if item["instr_id"] not in seen:

@@ -49,13 +49,22 @@ def add_compare_command(subparsers: argparse._SubParsersAction) -> argparse.Argu
 
 
 def run_compare_command(args: argparse.Namespace) -> int:
-    from harness_adapters.analysis.compare import Scorer, compare, load_results, to_markdown, write_outputs
+    from harness_adapters.analysis.compare import (
+        Scorer,
+        check_resamples,
+        compare,
+        load_results,
+        to_markdown,
+        write_outputs,
+    )
 
     names = args.names or []
     if len(names) > len(args.inputs):
         raise ConfigError(f"--name given {len(names)} times for {len(args.inputs)} inputs")
-    if args.resamples < 1:
-        raise ConfigError(f"--resamples: must be >= 1, got {args.resamples}")
+    try:
+        check_resamples(args.resamples)
+    except ValueError as exc:
+        raise ConfigError(f"--{exc}") from None
     scorer = Scorer(args.data_dir)
     agents = [load_results(path, args.split, name=names[i] if i < len(names) else None, scorer=scorer)
               for i, path in enumerate(args.inputs)]

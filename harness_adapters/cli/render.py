@@ -63,9 +63,16 @@ def _parse_size(text: str) -> tuple[int, int]:
 
 
 def _scans(data_dir: Path, requested: list[str] | None) -> list[str]:
-    from harness_adapters.builtin.connectivity import CONNECTIVITY_SUFFIX, connectivity_dir, read_scan_list
+    from harness_adapters.builtin.connectivity import (
+        CONNECTIVITY_SUFFIX,
+        check_scan_id,
+        connectivity_dir,
+        read_scan_list,
+    )
 
     scans = requested if requested else read_scan_list(data_dir)
+    for scan in requested or ():
+        check_scan_id(scan, "--scans")
     for scan in scans:
         path = connectivity_dir(data_dir) / f"{scan}{CONNECTIVITY_SUFFIX}"
         if not path.is_file():
@@ -86,16 +93,27 @@ class _Job:
 
 def _jobs(data_dir: Path, skyboxes: Path, scans: list[str], viewpoints: list[str] | None) -> list[_Job]:
     """Every (included) viewpoint of ``scans`` (``--viewpoints`` filters), its skybox checked to exist."""
-    from harness_adapters.builtin.connectivity import CONNECTIVITY_SUFFIX, connectivity_dir, read_json_list
+    from harness_adapters.builtin.connectivity import (
+        CONNECTIVITY_SUFFIX,
+        check_pose_entry,
+        check_unique_ids,
+        connectivity_dir,
+        is_safe_id,
+        read_json_list,
+    )
     from tagavlm_plugin.skybox_renderer import detect_skybox_kind
 
+    for vp in viewpoints or ():  # ids become file paths: the eval path's safe-id check
+        if not is_safe_id(vp):
+            raise ValueError(f"--viewpoints: {vp!r} is not a viewpoint id of letters, digits, '_' and '-' "
+                             "(ids become file names; path separators and '..' are refused)")
     wanted = set(viewpoints) if viewpoints else None
     jobs: list[_Job] = []
     for scan in scans:
         path = connectivity_dir(data_dir) / f"{scan}{CONNECTIVITY_SUFFIX}"
-        for k, item in enumerate(read_json_list(path, "viewpoints")):
-            if not isinstance(item, dict) or "image_id" not in item or len(item.get("pose", ())) != 16:
-                raise ValueError(f"{path}: viewpoint #{k} has no image_id or no 16-number pose")
+        items = read_json_list(path, "viewpoints")
+        check_unique_ids(path, [check_pose_entry(path, k, item) for k, item in enumerate(items)])
+        for item in items:
             if not item.get("included", True) or (wanted is not None and item["image_id"] not in wanted):
                 continue
             jobs.append(_Job(scan, item["image_id"], tuple(float(v) for v in item["pose"])))
@@ -372,6 +390,10 @@ def run_downsize_skybox(args: argparse.Namespace) -> int:
     root = Path(args.skyboxes)
     if not root.is_dir():
         raise FileNotFoundError(f"--skyboxes: folder not found: {root}")
+    from harness_adapters.builtin.connectivity import check_scan_id
+
+    for scan in args.scans or ():
+        check_scan_id(scan, "--scans")
     scans = args.scans or sorted(p.name for p in root.iterdir() if (p / SKYBOX_SUBDIR).is_dir())
     jobs = []
     for scan in scans:
