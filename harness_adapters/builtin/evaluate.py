@@ -583,6 +583,7 @@ def _run_evaluation(cfg: EvalConfig, stream: Any, ctx: Any) -> EvalOutcome:
         def start() -> dict[str, dict]:
             if not ctx.is_main:
                 return {}
+            folded = _fold_rank_files(prep, required)  # refuses foreign or edited records before any write
             record = to_dict(cfg)
             record["data_dir"] = str(prep.data_dir)
             record["output"] = str(prep.output)
@@ -590,7 +591,7 @@ def _run_evaluation(cfg: EvalConfig, stream: Any, ctx: Any) -> EvalOutcome:
             if fidelity is not None:
                 record["fidelity"] = fidelity
             _write_json_atomic(prep.output / RUN_FILE, record)
-            return _fold_rank_files(prep, required)
+            return folded
 
         done = ctx.step(start)
         finished = set(ctx.all_gather(sorted(done))[0])
