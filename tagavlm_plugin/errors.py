@@ -14,9 +14,12 @@ library (torch, numpy, PIL) without our code translating them stay bugs: they ne
 """
 from __future__ import annotations
 
+import contextlib
 import dis
+import errno
 import json
 import os
+from collections.abc import Iterator
 from pathlib import Path
 from types import TracebackType
 
@@ -63,6 +66,31 @@ def parse_json_line(line: str | bytes) -> object:
         return json.loads(line)
     except RecursionError:
         raise ValueError("JSON nested too deeply") from None
+
+
+class OutputWriteError(UserInputError):
+    """An output file could not be written (a full disk, a quota, a read-only mount); names the file."""
+
+
+def write_error(path: str | os.PathLike, exc: OSError) -> OutputWriteError:
+    """The one-line error for a failed write of ``path`` (``write()`` errors carry no file name)."""
+    reason = exc.strerror or str(exc).strip() or type(exc).__name__
+    full = exc.errno == errno.ENOSPC or os.strerror(errno.ENOSPC) in str(exc) or f"errno = {errno.ENOSPC}" in str(exc)
+    hint = "; free some space and run the same command again (it resumes)" if full else ""
+    return OutputWriteError(f"{path}: cannot write ({reason}){hint}")
+
+
+@contextlib.contextmanager
+def writing(path: str | os.PathLike, partial: str | os.PathLike | None = None) -> Iterator[None]:
+    """Turn an ``OSError`` while writing ``path`` into :func:`write_error`; ``partial`` (the temporary
+    file of an atomic write) is removed first, so nothing half-written is kept as if it were whole."""
+    try:
+        yield
+    except OSError as exc:
+        if partial is not None:
+            with contextlib.suppress(OSError):
+                Path(partial).unlink()
+        raise write_error(path, exc) from None
 
 
 def _own_roots() -> tuple[Path, ...]:

@@ -40,7 +40,7 @@ from typing import Any
 
 from tagavlm_plugin.config_utils import ConfigError, load_config, to_dict
 from tagavlm_plugin.constants import MAX_DECISIONS
-from tagavlm_plugin.errors import parse_json_line
+from tagavlm_plugin.errors import parse_json_line, writing
 
 from .run_folder import check_output_path, open_run_folder
 
@@ -146,9 +146,7 @@ class EvalOutcome:
 
 
 def _write_json_atomic(path: Path, data: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
+    _write_bytes_atomic(path, (json.dumps(data, indent=2) + "\n").encode("utf-8"))
 
 
 def _sha256_file(path: Path) -> str:
@@ -257,6 +255,36 @@ def _check_resume_identity(output: Path, mine: dict) -> None:
         )
 
 
+class AppendLog:
+    """``results.jsonl`` (or a rank file) opened for appending records, one ``os.write`` loop each, no
+    buffer: a failed write (a full disk) raises one error naming the file and may leave a torn last
+    line, which the next run drops before it reruns that episode (:func:`read_results_file`).
+    ``header`` (a rank file's identity line) starts the file anew."""
+
+    def __init__(self, path: Path, header: str | None = None) -> None:
+        self.path = path
+        flags = os.O_WRONLY | os.O_CREAT | (os.O_TRUNC if header is not None else os.O_APPEND)
+        with writing(path):
+            self._fd = os.open(path, flags, 0o644)
+        if header is not None:
+            self.append(header)
+
+    def append(self, text: str) -> None:
+        view = memoryview(text.encode("utf-8"))
+        with writing(self.path):
+            while view:
+                view = view[os.write(self._fd, view):]
+
+    def close(self) -> None:
+        os.close(self._fd)
+
+    def __enter__(self) -> "AppendLog":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
 @dataclass
 class ResultsFile:
     """What :func:`read_results_file` found: the good records and the lines it moved aside."""
@@ -325,7 +353,7 @@ def read_results_file(path: Path, known_ids: set[str] | None = None,
             out.truncated_tail = True
     if bad:
         rejected_path = path.with_name(REJECTED_FILE)
-        with rejected_path.open("ab") as fh:
+        with writing(rejected_path), rejected_path.open("ab") as fh:
             fh.write(b"".join(line + b"\n" for line in bad))
         out.rejected = len(bad)
     repaired = b"".join(line + b"\n" for line in good)
@@ -340,9 +368,11 @@ def read_results(path: Path, known_ids: set[str] | None = None) -> dict[str, dic
 
 
 def _write_bytes_atomic(path: Path, data: bytes) -> None:
+    """``path`` replaced by ``data`` whole, or left as it was (a full disk: one line naming it)."""
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+    with writing(path, partial=tmp):
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
 
 
 def _summary_table(metrics: dict[str, Any]) -> str:
@@ -601,17 +631,15 @@ def _run_evaluation(cfg: EvalConfig, stream: Any, ctx: Any) -> EvalOutcome:
         label = f"{cfg.agent} {cfg.split}" + (f" rank 0/{ctx.world_size}" if ctx.distributed else "")
 
         def run_shard() -> None:
-            if ctx.distributed:  # rank files name the run they belong to (checked when folded)
-                own_path.write_text(rank_file_header(prep.identity), encoding="utf-8")
-            with own_path.open("a", encoding="utf-8") as fh, \
-                    tqdm(total=len(prep.items) if not ctx.distributed else len(mine),
-                         initial=len(prep.items) - len(todo) if not ctx.distributed else 0,
-                         disable=not cfg.progress or not ctx.is_main, desc=label, unit="ep", file=sys.stderr) as bar:
+            log = AppendLog(own_path, header=rank_file_header(prep.identity) if ctx.distributed else None)
+            with log, tqdm(total=len(prep.items) if not ctx.distributed else len(mine),
+                           initial=len(prep.items) - len(todo) if not ctx.distributed else 0,
+                           disable=not cfg.progress or not ctx.is_main, desc=label, unit="ep",
+                           file=sys.stderr) as bar:
 
                 def on_result(result) -> None:
                     line = _score(prep.env, result)
-                    fh.write(json.dumps(line) + "\n")
-                    fh.flush()
+                    log.append(json.dumps(line) + "\n")
                     done[result.instr_id] = line
                     bar.update(1)
 

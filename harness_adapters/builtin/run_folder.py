@@ -180,19 +180,27 @@ def open_run_folder(path: Path | str | None, kind: str, markers: Iterable[str] =
         _check_contents(folder, kind, markers, what)
     if not os.access(folder, os.W_OK | os.X_OK):
         raise RunFolderError(f"{what}: cannot write into {folder}: permission denied")
-    lock_path = folder / LOCK_FILENAME
+    return RunFolder(folder, kind, lock_file(folder / LOCK_FILENAME, kind, what, folder), created)
+
+
+def lock_file(lock_path: Path, kind: str, what: str = "output", target: Path | None = None) -> int:
+    """Take the exclusive ``flock`` on ``lock_path`` and write the holder (PID, host, ``kind``) into
+    it; returns the descriptor (closing it releases the lock). A lock held by another process is
+    refused naming ``what``, ``target`` (the folder or file it guards) and the holder's PID."""
+    target = target if target is not None else lock_path
     try:
         fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
     except OSError as exc:
-        raise RunFolderError(f"{what}: cannot write into {folder}: {exc.strerror or exc}") from None
+        raise RunFolderError(f"{what}: cannot write into {lock_path.parent}: {exc.strerror or exc}") from None
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError as exc:
         os.close(fd)
         if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
-            raise RunFolderError(f"{what}: {folder} is in use by another tagavlm process (PID "
-                                 f"{_holder_pid(lock_path)}); wait for it to finish or choose another folder") from None
+            raise RunFolderError(f"{what}: {target} is in use by another tagavlm process (PID "
+                                 f"{_holder_pid(lock_path)}); wait for it to finish or choose another "
+                                 f"{'folder' if target.is_dir() else 'output'}") from None
         raise RunFolderError(f"{what}: cannot lock {lock_path}: {exc.strerror or exc}") from None
     os.ftruncate(fd, 0)
     os.pwrite(fd, (json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "kind": kind}) + "\n").encode(), 0)
-    return RunFolder(folder, kind, fd, created)
+    return fd

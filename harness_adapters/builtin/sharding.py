@@ -31,6 +31,10 @@ T = TypeVar("T")
 WORLD_SIZE_ENV = "WORLD_SIZE"
 RANK_ENV = "RANK"
 LOCAL_RANK_ENV = "LOCAL_RANK"
+MASTER_ADDR_ENV = "MASTER_ADDR"
+MASTER_PORT_ENV = "MASTER_PORT"
+LAUNCHER_ENV = (RANK_ENV, MASTER_ADDR_ENV, MASTER_PORT_ENV)
+"""What the ``env://`` rendezvous needs besides ``WORLD_SIZE`` (set by ``torchrun`` / ``accelerate launch``)."""
 WORDS_PER_DECISION = 5.0
 """Instruction words per decision when a split has no ground truth (R2R: ~29 words, ~6 decisions)."""
 GROUP_TIMEOUT_S = 3600
@@ -103,6 +107,15 @@ class DistContext:
             raise ConfigError(f"{WORLD_SIZE_ENV}/{RANK_ENV}/{LOCAL_RANK_ENV}: not integers ({exc})") from None
         if world_size <= 1:
             return cls()
+        missing = [name for name in LAUNCHER_ENV if not os.environ.get(name)]
+        if missing:
+            raise ConfigError(f"{WORLD_SIZE_ENV}={world_size} says this is one of {world_size} processes, but "
+                              f"{', '.join(missing)} {'is' if len(missing) == 1 else 'are'} not set: start sharded "
+                              "runs with torchrun or accelerate launch (they set the rendezvous variables), or unset "
+                              f"{WORLD_SIZE_ENV} for one process")
+        if not 0 <= rank < world_size or not 0 <= local_rank:
+            raise ConfigError(f"{RANK_ENV}={rank} / {LOCAL_RANK_ENV}={local_rank}: a rank must be in "
+                              f"0..{world_size - 1}")
         import torch.distributed as dist
 
         owns = False

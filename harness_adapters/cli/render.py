@@ -20,6 +20,7 @@ quality 95), for every viewpoint whose strip is missing (all with ``--force``).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 from dataclasses import dataclass
@@ -47,6 +48,15 @@ PARTIAL_SUFFIX = ".partial"
 """HDF5 runs write ``OUT.partial`` and rename it to ``OUT`` when every viewpoint is in."""
 GIB = 1024 ** 3
 MIB = 1024 ** 2
+SKYBOX_FACE_PX = 2048
+"""Side of Matterport's raw ``_sami`` skybox faces (the small strips hold 512 px faces)."""
+MAX_VIEW_SIDE = 2 * SKYBOX_FACE_PX
+MAX_VIEW_PIXELS = SKYBOX_FACE_PX * SKYBOX_FACE_PX
+"""``--size`` bounds: beyond the faces' resolution a view only interpolates, and the 36 views of a
+viewpoint (rendered together, with float intermediates) would need many GiB."""
+LOCK_SUFFIX = ".lock"
+"""HDF5 runs hold an exclusive lock on ``OUT.lock`` (folder runs on ``OUT/.tagavlm.lock``), as eval does."""
+RUN_KIND = "render-views"
 
 
 # ----------------------------------------------------------------------------- shared
@@ -59,6 +69,13 @@ def _parse_size(text: str) -> tuple[int, int]:
         raise ConfigError(f"--size: expected WIDTHxHEIGHT such as 640x480, got {text!r}") from None
     if width < 1 or height < 1:
         raise ConfigError(f"--size: width and height must be positive, got {text!r}")
+    if max(width, height) > MAX_VIEW_SIDE or width * height > MAX_VIEW_PIXELS:
+        from tagavlm_plugin.constants import NUM_VIEWS
+
+        need = NUM_VIEWS * width * height * 3
+        raise ConfigError(f"--size: at most {MAX_VIEW_SIDE} px a side and {MAX_VIEW_PIXELS:,} pixels a view, got "
+                          f"{text!r} (a viewpoint's {NUM_VIEWS} views are rendered at once: {need / GIB:,.1f} GiB of "
+                          f"images alone; the skybox faces hold {SKYBOX_FACE_PX} px, so larger views add no detail)")
     return width, height
 
 
@@ -135,9 +152,36 @@ def _progress(total: int, initial: int, enabled: bool, unit: str, desc: str) -> 
 
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    """``path`` written whole or not at all (a full disk: one line naming it, no ``.tmp`` left)."""
+    from tagavlm_plugin.errors import writing
+
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+    with writing(path, partial=tmp):
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+
+
+class _UserErrorsCross:
+    """``func`` in a worker process, a user error re-raised as :class:`WorkerInputError` with its one-line
+    message: the parent's CLI can only judge an exception by its type (the worker's traceback is not
+    ours), so a deliberate ``ValueError`` there would otherwise read as an internal error."""
+
+    def __init__(self, func: Any) -> None:
+        self.func = func
+
+    def __call__(self, job: Any) -> Any:
+        from tagavlm_plugin.errors import is_user_error, user_message
+
+        try:
+            return self.func(job)
+        except Exception as exc:  # noqa: BLE001 - user errors cross as one line; bugs stay as they are
+            if is_user_error(exc):
+                raise WorkerInputError(user_message(exc)) from None
+            raise
+
+
+class WorkerInputError(ConfigError):
+    """A user error raised in a worker process (the same one-line refusal as with one worker)."""
 
 
 # ----------------------------------------------------------------------------- render-views
@@ -255,7 +299,7 @@ def _map(func: Any, jobs: list[_Job], settings: _RenderSettings, workers: int) -
 
     context = multiprocessing.get_context("spawn")  # torch is not fork-safe once its threads started
     with context.Pool(workers, initializer=_init_worker, initargs=(settings,)) as pool:
-        yield from pool.imap_unordered(func, jobs)
+        yield from pool.imap_unordered(_UserErrorsCross(func), jobs)
 
 
 def _size_line(jobs: list[_Job], width: int, height: int, layout: str) -> str:
@@ -290,10 +334,11 @@ def _create_hdf5_layout(path: Path, jobs: list[_Job], width: int, height: int, c
     import h5py
 
     from tagavlm_plugin.constants import NUM_VIEWS
+    from tagavlm_plugin.errors import writing
 
     tmp = path.with_name(path.name + ".tmp")
     shape = (NUM_VIEWS, height, width, 3)
-    with h5py.File(tmp, "w") as handle:
+    with writing(path, partial=tmp), h5py.File(tmp, "w") as handle:
         handle.attrs[HDF5_CHANNEL_ORDER_ATTR] = channel_order
         for job in jobs:
             dcpl = h5py.h5p.create(h5py.h5p.DATASET_CREATE)
@@ -308,35 +353,85 @@ def _create_hdf5_layout(path: Path, jobs: list[_Job], width: int, height: int, c
 def _run_hdf5(jobs: list[_Job], settings: _RenderSettings, workers: int, progress: bool) -> int:
     import h5py
 
+    from harness_adapters.builtin.evaluate import AppendLog
     from tagavlm_plugin.constants import NUM_VIEWS
+    from tagavlm_plugin.errors import writing
 
     output = Path(settings.output)
     partial = output.with_name(output.name + PARTIAL_SUFFIX)
     record = partial.with_name(partial.name + PROGRESS_SUFFIX)
+    keys = [job.key for job in jobs]
+    if partial.is_file():
+        layout = _read_partial_layout(partial)
+        if layout is None:  # not readable as HDF5 (cut short, overwritten): its records mean nothing
+            print(f"render-views: {partial} is damaged (not a readable HDF5 file); starting it again",
+                  file=sys.stderr, flush=True)
+            partial.unlink()
     if not partial.is_file():
         record.unlink(missing_ok=True)
         _create_hdf5_layout(partial, jobs, settings.width, settings.height, settings.channel_order)
-    keys = [job.key for job in jobs]
-    with h5py.File(partial, "r") as handle:
-        stored_keys, order = set(handle.keys()), handle.attrs.get(HDF5_CHANNEL_ORDER_ATTR)
-        shapes = {handle[key].shape for key in stored_keys}
+        layout = _read_partial_layout(partial)
+    stored_keys, order, shapes = layout
     if stored_keys != set(keys) or order != settings.channel_order or \
             shapes != {(NUM_VIEWS, settings.height, settings.width, 3)}:
         raise ConfigError(f"{partial}: an unfinished run with other viewpoints, size or channel order; "
                           "rerun it with its own flags or delete it (and its .progress file)")
-    done = set(record.read_text(encoding="utf-8").split()) if record.is_file() else set()
+    done = _finished_keys(record)
     todo = [job for job in jobs if job.key not in done]
     with _progress(len(jobs), len(jobs) - len(todo), progress, "vp", "render-views") as bar, \
-            h5py.File(partial, "r+") as handle, record.open("a", encoding="utf-8") as log:
+            h5py.File(partial, "r+") as handle, AppendLog(record) as log:
         for key, views in _map(_hdf5_job, todo, settings, workers):
-            handle[key].write_direct(views)
-            handle.flush()
-            log.write(key + "\n")
-            log.flush()
+            with writing(partial):  # a viewpoint is recorded as finished only once its bytes are in
+                handle[key].write_direct(views)
+                handle.flush()
+            log.append(key + "\n")
             bar.update(1)
     os.replace(partial, output)
     record.unlink(missing_ok=True)
     return len(todo)
+
+
+def _read_partial_layout(partial: Path) -> tuple[set[str], Any, set[tuple]] | None:
+    """(keys, channel order, dataset shapes) of an unfinished HDF5 file; ``None`` when h5py cannot read it."""
+    import h5py
+
+    try:
+        with h5py.File(partial, "r") as handle:
+            keys = set(handle.keys())
+            return keys, handle.attrs.get(HDF5_CHANNEL_ORDER_ATTR), {handle[key].shape for key in keys}
+    except (OSError, KeyError, ValueError):
+        return None
+
+
+def _finished_keys(record: Path) -> set[str]:
+    """Keys of the progress record, only whole lines (a line torn by a kill or a full disk is not a key)."""
+    if not record.is_file():
+        return set()
+    text = record.read_text(encoding="utf-8")
+    lines = text.split("\n")
+    return {line.strip() for line in lines[:-1] if line.strip()}
+
+
+@contextlib.contextmanager
+def _render_lock(output: Path, is_hdf5: bool) -> Iterator[None]:
+    """An exclusive lock for the run, as eval's (:func:`run_folder.lock_file`): a second process
+    rendering into the same ``OUT`` is refused with the holder's PID instead of corrupting it."""
+    from harness_adapters.builtin.run_folder import LOCK_FILENAME, lock_file
+
+    if is_hdf5:
+        output.parent.mkdir(parents=True, exist_ok=True)
+        lock_path = output.with_name(output.name + LOCK_SUFFIX)
+    else:
+        output.mkdir(parents=True, exist_ok=True)
+        lock_path = output / LOCK_FILENAME
+    fd = lock_file(lock_path, RUN_KIND, "--output")
+    try:
+        yield
+    finally:
+        os.ftruncate(fd, 0)
+        os.close(fd)
+        if is_hdf5 and output.exists():
+            lock_path.unlink(missing_ok=True)  # finished: nothing left to protect next to OUT
 
 
 def run_render_views(args: argparse.Namespace) -> int:
@@ -360,8 +455,9 @@ def run_render_views(args: argparse.Namespace) -> int:
     settings = _RenderSettings(str(skyboxes), width, height, float(args.vfov), args.channel_order, args.device,
                                str(output), None if is_hdf5 else args.image_format, threads)
     print(_size_line(jobs, width, height, "hdf5" if is_hdf5 else args.image_format), flush=True)
-    rendered = _run_hdf5(jobs, settings, args.workers, args.progress) if is_hdf5 else \
-        _run_folder(jobs, settings, args.workers, args.progress)
+    with _render_lock(output, is_hdf5):
+        rendered = _run_hdf5(jobs, settings, args.workers, args.progress) if is_hdf5 else \
+            _run_folder(jobs, settings, args.workers, args.progress)
     print(f"render-views: rendered {rendered:,} viewpoints ({len(jobs) - rendered:,} already done) -> {output}")
     return 0
 
@@ -377,10 +473,15 @@ def _sami_viewpoints(folder: Path) -> list[str]:
 
 
 def _downsize_job(job: tuple[str, str, str]) -> str:
+    from tagavlm_plugin.errors import writing
     from tagavlm_plugin.skybox_renderer import faces_to_strip, load_sami_faces, small_strip_path, write_strip_jpeg
 
     root, scan, viewpoint = job
-    write_strip_jpeg(faces_to_strip(load_sami_faces(root, scan, viewpoint)), small_strip_path(root, scan, viewpoint))
+    target = small_strip_path(root, scan, viewpoint)
+    strip = faces_to_strip(load_sami_faces(root, scan, viewpoint))
+    # write_strip_jpeg writes TARGET.tmp and renames it: on a full disk the strip is not left half-written.
+    with writing(target, partial=target.with_name(target.name + ".tmp")):
+        write_strip_jpeg(strip, target)
     return viewpoint
 
 
@@ -416,7 +517,7 @@ def run_downsize_skybox(args: argparse.Namespace) -> int:
             import multiprocessing
 
             with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
-                for _ in pool.imap_unordered(_downsize_job, jobs):
+                for _ in pool.imap_unordered(_UserErrorsCross(_downsize_job), jobs):
                     bar.update(1)
     print(f"downsize-skybox: wrote {len(jobs):,} _skybox_small.jpg strips under {root}")
     return 0
