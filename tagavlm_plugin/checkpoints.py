@@ -31,7 +31,9 @@ import enum
 import json
 import logging
 import math
+import pickle
 import re
+import warnings
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -188,6 +190,20 @@ def _weight_files(folder: Path) -> list[Path]:
     )
 
 
+def _unpickler_reason(error: BaseException) -> str:
+    """What torch's weights-only unpickler refused (``unsupported GLOBAL posix.system``), without its
+    paragraphs of advice (among them: retry with ``weights_only=False``, which would run the payload)."""
+    kept = []
+    for line in (line.strip() for line in str(error).splitlines()):
+        if not line or line.startswith(("Weights only load failed", "Check the documentation")):
+            continue
+        if "WeightsUnpickler error:" in line:
+            line = line.split("WeightsUnpickler error:", 1)[1].strip()
+        if line:
+            kept.append(line.rstrip("."))
+    return "; ".join(kept) or "an instruction the weights-only unpickler does not allow"
+
+
 def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     """All tensors of a checkpoint folder on CPU (safetensors, or pickles with ``weights_only=True``)."""
     from safetensors import SafetensorError
@@ -203,9 +219,18 @@ def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
                                       f"{error}") from None
         else:
             try:
-                shard = torch.load(file, map_location="cpu", weights_only=True)
+                with warnings.catch_warnings():  # torch warns (multi-line) about unusual pickle protocols
+                    warnings.simplefilter("ignore", UserWarning)
+                    shard = torch.load(file, map_location="cpu", weights_only=True)
+            except pickle.UnpicklingError as error:  # refused by the weights-only unpickler: never executed
+                raise CheckpointError(f"{file}: refused by torch.load(weights_only=True): {_unpickler_reason(error)} "
+                                      "(a .bin is a pickle, which can run code when loaded: only plain tensors are "
+                                      "accepted, and nothing in it was run); convert it to .safetensors where you "
+                                      "trust it (safetensors.torch.save_file) and load that") from None
             except Exception as error:  # noqa: BLE001 - re-raised with the file name
-                raise CheckpointError(f"{file} cannot be read with torch.load(weights_only=True): {error}") from error
+                message = " ".join(str(error).split())
+                raise CheckpointError(f"{file} cannot be read with torch.load(weights_only=True): "
+                                      f"{message}") from None
             if not isinstance(shard, dict):
                 raise CheckpointError(f"{file} does not hold a state dict (got {type(shard).__name__})")
         duplicated = sorted(set(shard) & set(state_dict))
@@ -499,34 +524,25 @@ def load_mapped_state_dict(
     when it is a terminal).
     """
     expected = model.state_dict()
-    tied = set(getattr(model, "all_tied_weights_keys", {}) or {}) if model.config.tie_word_embeddings else set()
+    tied = _tied_keys(model)
     star_keys = {key for key in expected if OUR_STAR_SUFFIX in key}
     missing = sorted(key for key in expected if key not in mapped and key not in tied)
     missing_star = [key for key in missing if key in star_keys]
-    missing_other = [key for key in missing if key not in star_keys]
-    mis_shaped = sorted(
-        f"{key}: checkpoint {tuple(tensor.shape)} vs model {tuple(expected[key].shape)}"
-        for key, tensor in mapped.items()
-        if key in expected and tuple(tensor.shape) != tuple(expected[key].shape)
-    )
     unexpected = sorted(unknown + [key for key in mapped if key not in expected])
+    shape_problems, unexpected_problems = _structure_problems(expected, mapped, unknown, tied, allow_missing_star,
+                                                              allow_unexpected)
+    problems = list(shape_problems)
     not_float = sorted(
         f"{key}: {str(tensor.dtype).removeprefix('torch.')}"
         for key, tensor in mapped.items()
         if key in expected and expected[key].is_floating_point() and not tensor.is_floating_point()
     )
     non_finite = _non_finite_tensors({key: tensor for key, tensor in mapped.items() if key in expected}, progress)
-    problems = []
-    if missing_other or (missing_star and not allow_missing_star):
-        problems.append(f"missing tensors ({len(missing_other) + len(missing_star)}): {missing_other + missing_star}")
-    if mis_shaped:
-        problems.append(f"mis-shaped tensors ({len(mis_shaped)}): {mis_shaped}")
     if not_float:
         problems.append(f"non-float tensors where the model holds floats ({len(not_float)}): {not_float}")
     if non_finite:
         problems.append(f"tensors with NaN or inf values ({len(non_finite)}): {non_finite}")
-    if unexpected and not allow_unexpected:
-        problems.append(f"unexpected tensors ({len(unexpected)}): {unexpected}")
+    problems += unexpected_problems
     if problems:
         raise CheckpointError(f"{source}: " + "; ".join(problems))
     if unexpected:
@@ -541,6 +557,52 @@ def load_mapped_state_dict(
     loadable = {key: tensor for key, tensor in mapped.items() if key in expected}
     model.load_state_dict(loadable, strict=False)
     model.tie_weights()
+
+
+def _tied_keys(model: torch.nn.Module) -> set[str]:
+    return set(getattr(model, "all_tied_weights_keys", {}) or {}) if model.config.tie_word_embeddings else set()
+
+
+def _structure_problems(expected: dict[str, torch.Tensor], mapped: dict[str, torch.Tensor], unknown: list[str],
+                        tied: set[str], allow_missing_star: bool,
+                        allow_unexpected: bool) -> tuple[list[str], list[str]]:
+    """(missing and mis-shaped, unexpected) tensor problems: what names and shapes alone tell
+    (``expected`` may be meta tensors)."""
+    star_keys = {key for key in expected if OUR_STAR_SUFFIX in key}
+    missing = sorted(key for key in expected if key not in mapped and key not in tied)
+    missing_star = [key for key in missing if key in star_keys]
+    missing_other = [key for key in missing if key not in star_keys]
+    mis_shaped = sorted(
+        f"{key}: checkpoint {tuple(tensor.shape)} vs model {tuple(expected[key].shape)}"
+        for key, tensor in mapped.items()
+        if key in expected and tuple(tensor.shape) != tuple(expected[key].shape)
+    )
+    unexpected = sorted(unknown + [key for key in mapped if key not in expected])
+    problems = []
+    if missing_other or (missing_star and not allow_missing_star):
+        problems.append(f"missing tensors ({len(missing_other) + len(missing_star)}): {missing_other + missing_star}")
+    if mis_shaped:
+        problems.append(f"mis-shaped tensors ({len(mis_shaped)}): {mis_shaped}")
+    extra = [f"unexpected tensors ({len(unexpected)}): {unexpected}"] if unexpected and not allow_unexpected else []
+    return problems, extra
+
+
+def _check_shapes_before_building(config: TagaVLMConfig, dtype: torch.dtype, mapped: dict[str, torch.Tensor],
+                                  unknown: list[str], source: str, allow_missing_star: bool,
+                                  allow_unexpected: bool) -> None:
+    """Compare the stored tensors with the model ``config`` describes *before* allocating it: the model
+    is built on the meta device (shapes, no memory), so a config with absurd sizes (``hidden_size``
+    1e9 on a 0.6 MB checkpoint) is refused at once instead of allocating gigabytes first."""
+    try:
+        with torch.device("meta"):
+            skeleton = TagaVLMForConditionalGeneration._from_config(config, dtype=dtype)
+    except (ValueError, TypeError, RuntimeError, NotImplementedError):
+        return  # the real build below reports what is wrong with the config
+    shape_problems, unexpected_problems = _structure_problems(skeleton.state_dict(), mapped, unknown,
+                                                              _tied_keys(skeleton), allow_missing_star,
+                                                              allow_unexpected)
+    if shape_problems or unexpected_problems:
+        raise CheckpointError(f"{source}: " + "; ".join(shape_problems + unexpected_problems))
 
 
 def _non_finite_tensors(tensors: dict[str, torch.Tensor], progress: bool = False) -> list[str]:
@@ -620,6 +682,10 @@ def load_tagavlm(
     if dropped:
         logger.info("%s: not loading %d tensors the model never uses: %s", folder, len(dropped), dropped)
     dtype = torch_dtype if torch_dtype is not None else stored_dtype(mapped)
+    source = f"{layout.value} checkpoint {folder}"
+    _check_shapes_before_building(config, dtype, mapped, unknown, source,
+                                  allow_missing_star=layout is not CheckpointFormat.TAGAVLM,
+                                  allow_unexpected=allow_unexpected)
     try:
         model = TagaVLMForConditionalGeneration._from_config(config, dtype=dtype)
     except (ValueError, TypeError, RuntimeError) as error:
@@ -630,7 +696,7 @@ def load_tagavlm(
         model,
         mapped,
         unknown,
-        f"{layout.value} checkpoint {folder}",
+        source,
         allow_missing_star=layout is not CheckpointFormat.TAGAVLM,
         allow_unexpected=allow_unexpected,
         progress=progress,

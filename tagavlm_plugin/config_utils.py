@@ -148,6 +148,64 @@ def to_dict(obj: Any) -> Any:
     return obj
 
 
+MAX_YAML_DEPTH = 64
+"""Deepest nesting a config may have (the shipped configs nest 3 levels); deeper is refused before
+PyYAML's recursive composer could overflow the stack."""
+MAX_YAML_NODES = 100_000
+"""Most YAML nodes a config may hold *with every alias expanded* (the shipped configs hold ~100):
+a "billion laughs" file of 12 lines expands to 10^9 nodes, and everything that later walks the
+config (validation, the run's identity, run.json) would walk them all."""
+
+
+class _BoundedLoader(yaml.SafeLoader):
+    """PyYAML's safe loader with a nesting limit and a budget of expanded nodes (aliases count as the
+    size of what they point to), so a hostile or broken config is refused while it is read."""
+
+    def __init__(self, stream: str) -> None:
+        super().__init__(stream)
+        self._depth = 0
+        self._expanded = 0
+        self._sizes: dict[int, int] = {}
+
+    def _spend(self, nodes: int) -> None:
+        self._expanded += nodes
+        if self._expanded > MAX_YAML_NODES:
+            raise yaml.YAMLError(f"more than {MAX_YAML_NODES:,} values once its aliases are expanded "
+                                 "(an alias bomb?); a config is a few hundred values")
+
+    def compose_node(self, parent: Any, index: Any) -> Any:
+        if self.check_event(yaml.AliasEvent):
+            node = super().compose_node(parent, index)
+            size = self._sizes.get(id(node))
+            if size is None:  # an alias inside the very node it names
+                raise yaml.YAMLError("an alias refers to a value that contains it (a recursive alias)")
+            self._spend(size)
+            return node
+        self._depth += 1
+        if self._depth > MAX_YAML_DEPTH:
+            raise yaml.YAMLError(f"nested more than {MAX_YAML_DEPTH} levels deep; a config nests a few levels")
+        start = self._expanded
+        self._spend(1)
+        try:
+            node = super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+        self._sizes[id(node)] = self._expanded - start
+        return node
+
+
+def safe_load_yaml(text: str) -> Any:
+    """``yaml.safe_load`` with :data:`MAX_YAML_DEPTH` and :data:`MAX_YAML_NODES` enforced (a
+    ``yaml.YAMLError`` saying which); the result is the same as ``yaml.safe_load`` otherwise."""
+    loader = _BoundedLoader(text)
+    try:
+        return loader.get_single_data()
+    except RecursionError:
+        raise yaml.YAMLError("nested too deeply") from None
+    finally:
+        loader.dispose()
+
+
 def parse_override(text: str) -> tuple[list[str], Any]:
     """``"a.b=3"`` -> (["a", "b"], 3); the value is parsed as YAML (``true``, ``1e-5``, ``[1, 2]``)."""
     if "=" not in text:
@@ -157,7 +215,7 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     if not key or any(not part for part in key.split(".")):
         raise ConfigError(f"override {text!r} has an empty key")
     try:
-        value = yaml.safe_load(raw) if raw.strip() else ""
+        value = safe_load_yaml(raw) if raw.strip() else ""
     except yaml.YAMLError as exc:
         raise ConfigError(f"override {key}: cannot parse value {raw!r}: {exc}") from None
     return key.split("."), value
@@ -188,7 +246,7 @@ def read_yaml(path: str | os.PathLike) -> dict:
     if not p.is_file():
         raise ConfigError(f"config file not found: {p}")
     try:
-        data = yaml.safe_load(p.read_text(encoding="utf-8"))
+        data = safe_load_yaml(p.read_text(encoding="utf-8"))
     except UnicodeDecodeError as exc:
         raise ConfigError(f"{p}: not UTF-8 text (byte {exc.start}: {exc.reason})") from None
     except yaml.YAMLError as exc:

@@ -20,18 +20,41 @@ if TYPE_CHECKING:
     from .env import R2RBatchEnv
 
 AgentFactory = Callable[[Any, "R2RBatchEnv"], NavAgent]
+OptionsValidator = Callable[[Any], Any]
+"""``validator(eval_config) -> options``: the agent's validated ``agent_options`` (a dataclass),
+without building the agent; ``ConfigError`` naming the field when they are wrong."""
 _FACTORIES: dict[str, Union[AgentFactory, str]] = {}
+_VALIDATORS: dict[str, Union[OptionsValidator, str]] = {}
 
 
-def register_agent(name: str, factory: Union[AgentFactory, str], overwrite: bool = False) -> None:
-    """Make ``name`` buildable; ``factory`` is a callable or a lazy ``"module:function"`` string."""
+def register_agent(name: str, factory: Union[AgentFactory, str], overwrite: bool = False,
+                   options: Union[OptionsValidator, str, None] = None) -> None:
+    """Make ``name`` buildable; ``factory`` is a callable or a lazy ``"module:function"`` string.
+
+    ``options`` (same forms) validates ``agent_options`` alone: the harness calls it before any data
+    is read or hashed (:func:`validate_agent_options`), so a bad key is refused at once, and only
+    the ``Path`` fields of what it returns enter the run's fingerprint.
+    """
     if not name or not isinstance(name, str):
         raise ValueError(f"agent name must be a non-empty string, got {name!r}")
     if name in _FACTORIES and not overwrite:
         raise ValueError(f"agent {name!r} is already registered (pass overwrite=True to replace it)")
-    if isinstance(factory, str) and ":" not in factory:
-        raise ValueError(f"lazy factory {factory!r} must look like 'module:function'")
+    for spec in (factory, options):
+        if isinstance(spec, str) and ":" not in spec:
+            raise ValueError(f"lazy factory {spec!r} must look like 'module:function'")
     _FACTORIES[name] = factory
+    _VALIDATORS.pop(name, None)
+    if options is not None:
+        _VALIDATORS[name] = options
+
+
+def validate_agent_options(name: str, eval_config: Any) -> Any:
+    """The validated ``agent_options`` of agent ``name`` (its registered validator), ``None`` when it
+    registered none; an unknown agent raises ConfigError naming ``agent``."""
+    if name not in _FACTORIES:
+        raise ConfigError(f"agent: unknown agent {name!r} (available: {', '.join(available_agents())})")
+    validator = _VALIDATORS.get(name)
+    return None if validator is None else resolve_factory(validator)(eval_config)
 
 
 def available_agents() -> list[str]:
@@ -65,17 +88,27 @@ def _options(eval_config: Any) -> dict:
     return dict(getattr(eval_config, "agent_options", None) or {})
 
 
+def _no_options(eval_config: Any) -> _NoOptions:
+    return from_dict(_NoOptions, _options(eval_config), "agent_options")
+
+
+def _random_options(eval_config: Any) -> Any:
+    from .baselines import RandomAgentOptions
+
+    return from_dict(RandomAgentOptions, _options(eval_config), "agent_options")
+
+
 def _shortest(eval_config: Any, env: "R2RBatchEnv") -> NavAgent:
     from .baselines import ShortestAgent
 
-    from_dict(_NoOptions, _options(eval_config), "agent_options")
+    _no_options(eval_config)
     return ShortestAgent(env.shortest_paths)
 
 
 def _random(eval_config: Any, env: "R2RBatchEnv") -> NavAgent:
-    from .baselines import RandomAgent, RandomAgentOptions
+    from .baselines import RandomAgent
 
-    opts = from_dict(RandomAgentOptions, _options(eval_config), "agent_options")
+    opts = _random_options(eval_config)
     seed = opts.seed if opts.seed is not None else int(getattr(eval_config, "seed", 0))
     return RandomAgent(seed=seed, max_moves=opts.max_moves)
 
@@ -83,11 +116,12 @@ def _random(eval_config: Any, env: "R2RBatchEnv") -> NavAgent:
 def _stop(eval_config: Any, env: "R2RBatchEnv") -> NavAgent:
     from .baselines import StopAgent
 
-    from_dict(_NoOptions, _options(eval_config), "agent_options")
+    _no_options(eval_config)
     return StopAgent()
 
 
-register_agent("shortest", _shortest)
-register_agent("random", _random)
-register_agent("stop", _stop)
-register_agent("tagavlm", "harness_adapters.builtin.tagavlm_factory:build_tagavlm_agent")
+register_agent("shortest", _shortest, options=_no_options)
+register_agent("random", _random, options=_random_options)
+register_agent("stop", _stop, options=_no_options)
+register_agent("tagavlm", "harness_adapters.builtin.tagavlm_factory:build_tagavlm_agent",
+               options="harness_adapters.builtin.tagavlm_factory:agent_config_from_eval_config")

@@ -183,9 +183,19 @@ def path_identity(path: Path) -> str:
 
 
 def _option_paths(options: Any, prefix: str = "agent_options") -> dict[str, str]:
-    """Identities of every string value of ``agent_options`` (nested) that names an existing file or folder."""
+    """Identities of the files and folders the agent's options name.
+
+    ``options`` validated by the agent's registered validator (a dataclass): only its ``Path``
+    values, the paths the agent uses (a string such as a note naming ``/usr`` is not walked). A
+    raw mapping (an agent registered without a validator): every string naming an existing path.
+    """
     found: dict[str, str] = {}
-    if isinstance(options, dict):
+    if dataclasses.is_dataclass(options) and not isinstance(options, type):
+        for f in dataclasses.fields(options):
+            value = getattr(options, f.name)
+            if isinstance(value, Path) or dataclasses.is_dataclass(value) or isinstance(value, (list, tuple, dict)):
+                found.update(_used_paths(value, f"{prefix}.{f.name}"))
+    elif isinstance(options, dict):
         for key, value in options.items():
             found.update(_option_paths(value, f"{prefix}.{key}"))
     elif isinstance(options, (list, tuple)):
@@ -196,7 +206,21 @@ def _option_paths(options: Any, prefix: str = "agent_options") -> dict[str, str]
     return found
 
 
-def data_fingerprint(cfg: EvalConfig, annotations: Path, connectivity_files: list[Path], items: list[dict]) -> dict:
+def _used_paths(value: Any, prefix: str) -> dict[str, str]:
+    """The ``Path`` values under one field of validated options (nested dataclasses and lists)."""
+    if isinstance(value, Path):
+        return {prefix: path_identity(value)} if str(value) and value.exists() else {}
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return _option_paths(value, prefix)
+    found: dict[str, str] = {}
+    items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, (list, tuple)) else ()
+    for key, item in items:
+        found.update(_used_paths(item, f"{prefix}.{key}" if isinstance(value, dict) else f"{prefix}[{key}]"))
+    return found
+
+
+def data_fingerprint(cfg: EvalConfig, annotations: Path, connectivity_files: list[Path], items: list[dict],
+                     options: Any = None) -> dict:
     """What determines the results besides the config fields: see the module docstring."""
     ids = hashlib.sha256("\n".join(item["instr_id"] for item in items).encode()).hexdigest()
     conn = hashlib.sha256()
@@ -210,7 +234,7 @@ def data_fingerprint(cfg: EvalConfig, annotations: Path, connectivity_files: lis
         "max_episodes": cfg.max_episodes,
         "episodes": len(items),
         "episode_ids_sha256": ids,
-        "agent_files": _option_paths(to_dict(cfg.agent_options)),
+        "agent_files": _option_paths(to_dict(cfg.agent_options) if options is None else options),
     }
 
 
@@ -416,10 +440,13 @@ class _Prepared:
 
 
 def _prepare(cfg: EvalConfig) -> _Prepared:
+    from .agents import validate_agent_options
     from .connectivity import Connectivity
     from .env import R2RBatchEnv
     from .episodes import load_episodes, split_file
 
+    # The agent and its option names first: a bad key is refused before any file is read or hashed.
+    options = validate_agent_options(cfg.agent, cfg)
     data_dir = cfg.resolved_data_dir()
     output = check_output_path(cfg.resolved_output())
     connectivity = Connectivity(data_dir)
@@ -427,7 +454,8 @@ def _prepare(cfg: EvalConfig) -> _Prepared:
     env = R2RBatchEnv(data_dir, cfg.split, batch_size=cfg.batch_size, connectivity=connectivity, episodes=episodes)
     items = env.data if cfg.max_episodes is None else env.data[:cfg.max_episodes]
     has_gt = all(item["instr_id"] in env.gt_trajs for item in items)
-    fingerprint = data_fingerprint(cfg, split_file(data_dir, cfg.split), _connectivity_files(data_dir, items), items)
+    fingerprint = data_fingerprint(cfg, split_file(data_dir, cfg.split), _connectivity_files(data_dir, items), items,
+                                   options)
     return _Prepared(data_dir, output, env, items, has_gt, fingerprint, _identity(cfg, fingerprint))
 
 
