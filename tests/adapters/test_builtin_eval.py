@@ -224,9 +224,10 @@ def _slow_eval_cmd(world, out, agent=SLOW_AGENT, delay_s=DELAY_S, batch_size=1):
         from harness_adapters.cli import main
         sys.exit(main(sys.argv[1:]))
     """)
+    # Only the slow agent takes delay_s: another agent's options are validated (and refused) before the lock.
+    options = ["--set", f"agent_options.delay_s={delay_s}"] if agent == SLOW_AGENT else []
     return [sys.executable, "-c", script, "eval", "--agent", agent, "--split", "val_tiny", "--data-dir",
-            str(world), "--output", str(out), "--no-progress", "--set", f"batch_size={batch_size}",
-            "--set", f"agent_options.delay_s={delay_s}"]
+            str(world), "--output", str(out), "--no-progress", "--set", f"batch_size={batch_size}", *options]
 
 
 def _wait_for_lines(proc, results: Path, lines: int, timeout_s: float = 60.0) -> None:
