@@ -217,7 +217,7 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     try:
         value = safe_load_yaml(raw) if raw.strip() else ""
     except yaml.YAMLError as exc:
-        raise ConfigError(f"override {key}: cannot parse value {raw!r}: {exc}") from None
+        raise ConfigError(f"override {key}: cannot parse value {raw!r:.80}: {' '.join(str(exc).split())}") from None
     return key.split("."), value
 
 
