@@ -192,9 +192,7 @@ def _option_paths(options: Any, prefix: str = "agent_options") -> dict[str, str]
     found: dict[str, str] = {}
     if dataclasses.is_dataclass(options) and not isinstance(options, type):
         for f in dataclasses.fields(options):
-            value = getattr(options, f.name)
-            if isinstance(value, Path) or dataclasses.is_dataclass(value) or isinstance(value, (list, tuple, dict)):
-                found.update(_used_paths(value, f"{prefix}.{f.name}"))
+            found.update(_used_paths(getattr(options, f.name), f"{prefix}.{f.name}"))
     elif isinstance(options, dict):
         for key, value in options.items():
             found.update(_option_paths(value, f"{prefix}.{key}"))
@@ -481,7 +479,7 @@ def _check_rank_header(path: Path, identity: dict) -> None:
     if not first.endswith(b"\n"):
         return  # empty, or killed before its header was whole: it holds no record
     try:
-        header = json.loads(first)
+        header = parse_json_line(first)
     except ValueError:
         header = None
     theirs = header.get(RANK_HEADER_KEY) if isinstance(header, dict) else None
@@ -517,7 +515,7 @@ def _check_record(prep: _Prepared, path: Path, record: dict) -> None:
     if instr_id not in prep.env.gt_trajs:
         return
     try:
-        rescored = _rescore(prep.env, instr_id, trajectory, submission)
+        rescored = _scores(prep.env, instr_id, trajectory, submission)
     except (KeyError, ValueError) as exc:
         raise ConfigError(f"{where}: cannot be rescored ({exc}); delete the line (or the file) to rerun the "
                           "episode") from None
@@ -526,7 +524,8 @@ def _check_record(prep: _Prepared, path: Path, record: dict) -> None:
                           "a run scored on other data); delete the line (or the file) to rerun the episode")
 
 
-def _rescore(env: Any, instr_id: str, trajectory: list, submission: list) -> dict:
+def _scores(env: Any, instr_id: str, trajectory: list, submission: list) -> dict:
+    """``{"metrics": DUET's episode scores, "official": the official evaluation's}`` of one episode."""
     from .metrics import official_episode_metrics
 
     scan, gt_path = env.gt_trajs[instr_id]
@@ -578,14 +577,9 @@ def _fold_rank_files(prep: _Prepared, required: tuple[str, ...]) -> dict[str, di
 
 def _score(env: Any, result: Any) -> dict:
     """The ``results.jsonl`` record of one finished episode (metrics where the split has ground truth)."""
-    from .metrics import official_episode_metrics
-
     line = result.to_json()
     if result.instr_id in env.gt_trajs:
-        scan, gt_path = env.gt_trajs[result.instr_id]
-        graph = env.connectivity.graph(scan)
-        line["metrics"] = env.eval_item(result.instr_id, result.trajectory)
-        line["official"] = official_episode_metrics(graph.shortest_distances, graph.is_edge, result.submission, gt_path)
+        line.update(_scores(env, result.instr_id, result.trajectory, result.submission))
     return line
 
 
