@@ -11,7 +11,10 @@ scans of ``DATA/connectivity/scans.txt`` unless ``--scans``/``--viewpoints`` nar
 ``_sami`` faces). ``OUT`` ending in ``.h5``/``.hdf5`` gets the authors' HDF5 layout (one
 ``(36, H, W, 3)`` uint8 dataset per ``{scan}_{vp}``); any other ``OUT`` the MapGPT folder layout
 ``OUT/{scan}/{vp}/{view}.{ext}``. It is resumable: run the same command again after a kill and it
-finishes the missing viewpoints, ending byte-identical to an uninterrupted run.
+finishes the missing viewpoints, ending byte-identical to an uninterrupted run. A run holds an
+exclusive lock on ``OUT.lock`` (HDF5) or ``OUT/.tagavlm.lock`` (folders), as ``tagavlm eval`` does;
+an unreadable ``OUT.partial`` is started again with a message; a full disk stops the run with one
+line naming the file, and nothing half-written is kept as finished.
 
 ``downsize-skybox`` makes ``{vp}_skybox_small.jpg`` from the six ``{vp}_skybox{0..5}_sami.jpg`` faces
 as MatterSim's ``scripts/downsize_skybox.py`` does (area resize to 512 px, faces side by side, JPEG
@@ -536,7 +539,9 @@ def add_render_views_command(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--scans", nargs="+", default=None, help="only these scans (default: scans.txt)")
     parser.add_argument("--viewpoints", nargs="+", default=None, help="only these viewpoints")
     parser.add_argument("--image-format", choices=IMAGE_FORMATS, default="jpg", help="folder layout's files")
-    parser.add_argument("--size", default=DEFAULT_SIZE, help="WIDTHxHEIGHT (default 640x480)")
+    parser.add_argument("--size", default=DEFAULT_SIZE,
+                        help=f"WIDTHxHEIGHT (default 640x480; at most {MAX_VIEW_SIDE} a side and "
+                             f"{MAX_VIEW_PIXELS:,} pixels)")
     parser.add_argument("--vfov", type=float, default=DEFAULT_VFOV_DEG, help="vertical field of view, degrees")
     parser.add_argument("--channel-order", choices=CHANNEL_ORDERS, default="rgb",
                         help="rgb (true colours) or bgr (MatterSim's arrays as the authors stored them)")
