@@ -360,8 +360,8 @@ def test_a_partial_launcher_environment_is_one_line_naming_what_is_missing(world
 def test_a_yaml_alias_bomb_is_refused_at_once(world, tmp_path, where):
     if where == "config":
         cfg = tmp_path / "bomb.yaml"
-        indented = "".join(f"  {line}\n" for line in BILLION_LAUGHS.splitlines())
-        cfg.write_text(f"agent: random\nbomb_options:\n{indented}")
+        indented = "".join(f"    {line}\n" for line in BILLION_LAUGHS.splitlines())
+        cfg.write_text(f"agent: random\nagent_options:\n  bomb:\n{indented}")  # walked by the fingerprint
         extra, names = ["--config", cfg], ["bomb.yaml", "aliases are expanded"]
     else:
         flow = "{" + ", ".join(line.replace(": ", ": ", 1) for line in BILLION_LAUGHS.splitlines()) + "}"
