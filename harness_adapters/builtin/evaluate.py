@@ -40,6 +40,7 @@ from typing import Any
 
 from tagavlm_plugin.config_utils import ConfigError, load_config, to_dict
 from tagavlm_plugin.constants import MAX_DECISIONS
+from tagavlm_plugin.errors import parse_json_line, writing
 
 from .run_folder import check_output_path, open_run_folder
 
@@ -50,6 +51,8 @@ REJECTED_FILE = "results.rejected.jsonl"
 RANK_RESULTS_FILE = "results.rank{rank}.jsonl"
 """Each rank's own records in a sharded run (merged into ``results.jsonl`` by rank 0)."""
 RANK_RESULTS_GLOB = "results.rank*.jsonl"
+RANK_HEADER_KEY = "rank_file_of_run"
+"""A rank file's first line is ``{"rank_file_of_run": <SHA-256 of the run's identity>}``."""
 METRICS_FILE = "metrics.json"
 SUBMISSION_FILE = "submit_{split}.json"
 DEFAULT_OUTPUT_ROOT = Path("runs")
@@ -143,9 +146,7 @@ class EvalOutcome:
 
 
 def _write_json_atomic(path: Path, data: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
+    _write_bytes_atomic(path, (json.dumps(data, indent=2) + "\n").encode("utf-8"))
 
 
 def _sha256_file(path: Path) -> str:
@@ -182,9 +183,17 @@ def path_identity(path: Path) -> str:
 
 
 def _option_paths(options: Any, prefix: str = "agent_options") -> dict[str, str]:
-    """Identities of every string value of ``agent_options`` (nested) that names an existing file or folder."""
+    """Identities of the files and folders the agent's options name.
+
+    ``options`` validated by the agent's registered validator (a dataclass): only its ``Path``
+    values, the paths the agent uses (a string such as a note naming ``/usr`` is not walked). A
+    raw mapping (an agent registered without a validator): every string naming an existing path.
+    """
     found: dict[str, str] = {}
-    if isinstance(options, dict):
+    if dataclasses.is_dataclass(options) and not isinstance(options, type):
+        for f in dataclasses.fields(options):
+            found.update(_used_paths(getattr(options, f.name), f"{prefix}.{f.name}"))
+    elif isinstance(options, dict):
         for key, value in options.items():
             found.update(_option_paths(value, f"{prefix}.{key}"))
     elif isinstance(options, (list, tuple)):
@@ -195,7 +204,21 @@ def _option_paths(options: Any, prefix: str = "agent_options") -> dict[str, str]
     return found
 
 
-def data_fingerprint(cfg: EvalConfig, annotations: Path, connectivity_files: list[Path], items: list[dict]) -> dict:
+def _used_paths(value: Any, prefix: str) -> dict[str, str]:
+    """The ``Path`` values under one field of validated options (nested dataclasses and lists)."""
+    if isinstance(value, Path):
+        return {prefix: path_identity(value)} if str(value) and value.exists() else {}
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return _option_paths(value, prefix)
+    found: dict[str, str] = {}
+    items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, (list, tuple)) else ()
+    for key, item in items:
+        found.update(_used_paths(item, f"{prefix}.{key}" if isinstance(value, dict) else f"{prefix}[{key}]"))
+    return found
+
+
+def data_fingerprint(cfg: EvalConfig, annotations: Path, connectivity_files: list[Path], items: list[dict],
+                     options: Any = None) -> dict:
     """What determines the results besides the config fields: see the module docstring."""
     ids = hashlib.sha256("\n".join(item["instr_id"] for item in items).encode()).hexdigest()
     conn = hashlib.sha256()
@@ -209,7 +232,7 @@ def data_fingerprint(cfg: EvalConfig, annotations: Path, connectivity_files: lis
         "max_episodes": cfg.max_episodes,
         "episodes": len(items),
         "episode_ids_sha256": ids,
-        "agent_files": _option_paths(to_dict(cfg.agent_options)),
+        "agent_files": _option_paths(to_dict(cfg.agent_options) if options is None else options),
     }
 
 
@@ -254,6 +277,36 @@ def _check_resume_identity(output: Path, mine: dict) -> None:
         )
 
 
+class AppendLog:
+    """``results.jsonl`` (or a rank file) opened for appending records, one ``os.write`` loop each, no
+    buffer: a failed write (a full disk) raises one error naming the file and may leave a torn last
+    line, which the next run drops before it reruns that episode (:func:`read_results_file`).
+    ``header`` (a rank file's identity line) starts the file anew."""
+
+    def __init__(self, path: Path, header: str | None = None) -> None:
+        self.path = path
+        flags = os.O_WRONLY | os.O_CREAT | (os.O_TRUNC if header is not None else os.O_APPEND)
+        with writing(path):
+            self._fd = os.open(path, flags, 0o644)
+        if header is not None:
+            self.append(header)
+
+    def append(self, text: str) -> None:
+        view = memoryview(text.encode("utf-8"))
+        with writing(self.path):
+            while view:
+                view = view[os.write(self._fd, view):]
+
+    def close(self) -> None:
+        os.close(self._fd)
+
+    def __enter__(self) -> "AppendLog":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
 @dataclass
 class ResultsFile:
     """What :func:`read_results_file` found: the good records and the lines it moved aside."""
@@ -264,13 +317,14 @@ class ResultsFile:
 
 
 def read_results_file(path: Path, known_ids: set[str] | None = None,
-                      required_keys: tuple[str, ...] = ("instr_id",)) -> ResultsFile:
+                      required_keys: tuple[str, ...] = ("instr_id",), header: str | None = None) -> ResultsFile:
     """Finished episodes of ``results.jsonl`` keyed by ``instr_id``; repairs the file.
 
     A last line cut short by a kill is removed (its episode will be rerun). A broken line
     anywhere else (not JSON, not an object, a missing key of ``required_keys``) is moved to
     ``results.rejected.jsonl`` next to it and its episode is rerun; the good records stay. An
-    ``instr_id`` outside ``known_ids`` means the file belongs to another run: ValueError.
+    ``instr_id`` outside ``known_ids`` means the file belongs to another run: ValueError. With
+    ``header``, a first line that is an object with that key is the file's header (kept, not a record).
     """
     if not path.is_file():
         return ResultsFile({})
@@ -282,7 +336,7 @@ def read_results_file(path: Path, known_ids: set[str] | None = None,
 
     def parse(line: bytes, n: int) -> dict | None:
         try:
-            record = json.loads(line)
+            record = parse_json_line(line)
         except ValueError:
             return None
         if not isinstance(record, dict) or not isinstance(record.get("instr_id"), str):
@@ -294,6 +348,14 @@ def read_results_file(path: Path, known_ids: set[str] | None = None,
     for n, line in enumerate(complete, start=1):
         if not line.strip():
             continue
+        if n == 1 and header is not None and line.lstrip().startswith(b"{"):
+            try:
+                first = parse_json_line(line)
+            except ValueError:
+                first = None
+            if isinstance(first, dict) and header in first:
+                good.append(line)
+                continue
         record = parse(line, n)
         if record is None:
             if n == len(complete) and not remainder.strip():
@@ -313,7 +375,7 @@ def read_results_file(path: Path, known_ids: set[str] | None = None,
             out.truncated_tail = True
     if bad:
         rejected_path = path.with_name(REJECTED_FILE)
-        with rejected_path.open("ab") as fh:
+        with writing(rejected_path), rejected_path.open("ab") as fh:
             fh.write(b"".join(line + b"\n" for line in bad))
         out.rejected = len(bad)
     repaired = b"".join(line + b"\n" for line in good)
@@ -328,9 +390,11 @@ def read_results(path: Path, known_ids: set[str] | None = None) -> dict[str, dic
 
 
 def _write_bytes_atomic(path: Path, data: bytes) -> None:
+    """``path`` replaced by ``data`` whole, or left as it was (a full disk: one line naming it)."""
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+    with writing(path, partial=tmp):
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
 
 
 def _summary_table(metrics: dict[str, Any]) -> str:
@@ -374,10 +438,13 @@ class _Prepared:
 
 
 def _prepare(cfg: EvalConfig) -> _Prepared:
+    from .agents import validate_agent_options
     from .connectivity import Connectivity
     from .env import R2RBatchEnv
     from .episodes import load_episodes, split_file
 
+    # The agent and its option names first: a bad key is refused before any file is read or hashed.
+    options = validate_agent_options(cfg.agent, cfg)
     data_dir = cfg.resolved_data_dir()
     output = check_output_path(cfg.resolved_output())
     connectivity = Connectivity(data_dir)
@@ -385,7 +452,8 @@ def _prepare(cfg: EvalConfig) -> _Prepared:
     env = R2RBatchEnv(data_dir, cfg.split, batch_size=cfg.batch_size, connectivity=connectivity, episodes=episodes)
     items = env.data if cfg.max_episodes is None else env.data[:cfg.max_episodes]
     has_gt = all(item["instr_id"] in env.gt_trajs for item in items)
-    fingerprint = data_fingerprint(cfg, split_file(data_dir, cfg.split), _connectivity_files(data_dir, items), items)
+    fingerprint = data_fingerprint(cfg, split_file(data_dir, cfg.split), _connectivity_files(data_dir, items), items,
+                                   options)
     return _Prepared(data_dir, output, env, items, has_gt, fingerprint, _identity(cfg, fingerprint))
 
 
@@ -393,20 +461,106 @@ def _rank_files(output: Path) -> list[Path]:
     return sorted(output.glob(RANK_RESULTS_GLOB))
 
 
+def run_digest(identity: dict) -> str:
+    """SHA-256 of a run's identity (the ``run.json`` fields :data:`IDENTITY_FIELDS`, fingerprint
+    included): what a rank file's header names, so only this run's rank files are folded in."""
+    return hashlib.sha256(json.dumps(identity, sort_keys=True).encode("utf-8")).hexdigest()
+
+
+def rank_file_header(identity: dict) -> str:
+    """The first line of a ``results.rank{r}.jsonl`` (:data:`RANK_HEADER_KEY`: the run's digest)."""
+    return json.dumps({RANK_HEADER_KEY: run_digest(identity)}) + "\n"
+
+
+def _check_rank_header(path: Path, identity: dict) -> None:
+    """Refuse a rank file that another run wrote (or one without the header a rank writes first)."""
+    with path.open("rb") as fh:
+        first = fh.readline()
+    if not first.endswith(b"\n"):
+        return  # empty, or killed before its header was whole: it holds no record
+    try:
+        header = parse_json_line(first)
+    except ValueError:
+        header = None
+    theirs = header.get(RANK_HEADER_KEY) if isinstance(header, dict) else None
+    if theirs != run_digest(identity):
+        what = f"run {_short(theirs)}" if isinstance(theirs, str) else "no run identity (no header line)"
+        raise ConfigError(f"{path}: a rank file of another run ({what}; this run is "
+                          f"{_short(run_digest(identity))}); refusing to fold its records in. Delete it to rerun "
+                          "its episodes, or choose another --output")
+
+
+def _check_record(prep: _Prepared, path: Path, record: dict) -> None:
+    """Refuse a finished record unless it is what this run would have written for its trajectory: a
+    walk from the episode's start along graph edges (the submission the same walk) and, on a split
+    with ground truth, metrics equal to those rescored from it. Edited records (failures turned to
+    successes) or records scored on other data are named instead of folded in."""
+    from .submission import SubmissionError, check_walk
+
+    instr_id = record["instr_id"]
+    where = f"{path}: instr_id {instr_id}"
+    item = prep.env.by_instr_id[instr_id]
+    graph = prep.env.connectivity.graph(item["scan"])
+    trajectory, submission = record["trajectory"], record["submission"]
+    try:
+        if not isinstance(trajectory, list) or not all(isinstance(step, list) for step in trajectory):
+            raise SubmissionError("trajectory must be [[start], [viewpoints...], ...]")
+        path_vps = [vp for step in trajectory for vp in step]
+        check_walk(path_vps, item["path"][0], graph, "record", label="trajectory")
+        if not isinstance(submission, list) or \
+                [t[0] if isinstance(t, list) and t else None for t in submission] != path_vps:
+            raise SubmissionError("its submission triples are not the trajectory's viewpoints")
+    except SubmissionError as exc:
+        raise ConfigError(f"{where}: {exc}; delete the line (or the file) to rerun the episode") from None
+    if instr_id not in prep.env.gt_trajs:
+        return
+    try:
+        rescored = _scores(prep.env, instr_id, trajectory, submission)
+    except (KeyError, ValueError) as exc:
+        raise ConfigError(f"{where}: cannot be rescored ({exc}); delete the line (or the file) to rerun the "
+                          "episode") from None
+    if {key: record.get(key) for key in rescored} != rescored:
+        raise ConfigError(f"{where}: its stored metrics differ from those of its trajectory (an edited record or "
+                          "a run scored on other data); delete the line (or the file) to rerun the episode")
+
+
+def _scores(env: Any, instr_id: str, trajectory: list, submission: list) -> dict:
+    """``{"metrics": DUET's episode scores, "official": the official evaluation's}`` of one episode."""
+    from .metrics import official_episode_metrics
+
+    scan, gt_path = env.gt_trajs[instr_id]
+    graph = env.connectivity.graph(scan)
+    return {"metrics": env.eval_item(instr_id, trajectory),
+            "official": official_episode_metrics(graph.shortest_distances, graph.is_edge, submission, gt_path)}
+
+
+def _read_checked(prep: _Prepared, path: Path, required: tuple[str, ...], rank_file: bool) -> ResultsFile:
+    """:func:`read_results_file` of ``results.jsonl`` or a rank file, every record re-checked
+    (:func:`_check_record`), a rank file's header first (:func:`_check_rank_header`)."""
+    known = {item["instr_id"] for item in prep.items}
+    if rank_file and path.is_file():
+        _check_rank_header(path, prep.identity)
+    found = read_results_file(path, known, required, header=RANK_HEADER_KEY if rank_file else None)
+    for record in found.done.values():
+        _check_record(prep, path, record)
+    return found
+
+
 def _fold_rank_files(prep: _Prepared, required: tuple[str, ...]) -> dict[str, dict]:
     """Rank 0 at the start of a run: every finished record of ``results.jsonl`` and of the rank files.
 
     Rank files left by an earlier sharded run (finished or killed, any number of ranks) are merged
     into ``results.jsonl`` (split order) and removed, so a run written by N processes resumes with M.
+    Only rank files of this run (their header names its identity) are folded, and every record is
+    re-checked against its trajectory first (:func:`_check_record`).
     """
     results_path = prep.output / RESULTS_FILE
-    known = {item["instr_id"] for item in prep.items}
-    found = read_results_file(results_path, known, required)
+    found = _read_checked(prep, results_path, required, rank_file=False)
     rejected = found.rejected
     done = found.done
     leftovers = _rank_files(prep.output)
     for path in leftovers:
-        part = read_results_file(path, known, required)
+        part = _read_checked(prep, path, required, rank_file=True)
         rejected += part.rejected
         for instr_id, record in part.done.items():
             done.setdefault(instr_id, record)
@@ -423,14 +577,9 @@ def _fold_rank_files(prep: _Prepared, required: tuple[str, ...]) -> dict[str, di
 
 def _score(env: Any, result: Any) -> dict:
     """The ``results.jsonl`` record of one finished episode (metrics where the split has ground truth)."""
-    from .metrics import official_episode_metrics
-
     line = result.to_json()
     if result.instr_id in env.gt_trajs:
-        scan, gt_path = env.gt_trajs[result.instr_id]
-        graph = env.connectivity.graph(scan)
-        line["metrics"] = env.eval_item(result.instr_id, result.trajectory)
-        line["official"] = official_episode_metrics(graph.shortest_distances, graph.is_edge, result.submission, gt_path)
+        line.update(_scores(env, result.instr_id, result.trajectory, result.submission))
     return line
 
 
@@ -486,6 +635,7 @@ def _run_evaluation(cfg: EvalConfig, stream: Any, ctx: Any) -> EvalOutcome:
         def start() -> dict[str, dict]:
             if not ctx.is_main:
                 return {}
+            folded = _fold_rank_files(prep, required)  # refuses foreign or edited records before any write
             record = to_dict(cfg)
             record["data_dir"] = str(prep.data_dir)
             record["output"] = str(prep.output)
@@ -493,7 +643,7 @@ def _run_evaluation(cfg: EvalConfig, stream: Any, ctx: Any) -> EvalOutcome:
             if fidelity is not None:
                 record["fidelity"] = fidelity
             _write_json_atomic(prep.output / RUN_FILE, record)
-            return _fold_rank_files(prep, required)
+            return folded
 
         done = ctx.step(start)
         finished = set(ctx.all_gather(sorted(done))[0])
@@ -503,15 +653,15 @@ def _run_evaluation(cfg: EvalConfig, stream: Any, ctx: Any) -> EvalOutcome:
         label = f"{cfg.agent} {cfg.split}" + (f" rank 0/{ctx.world_size}" if ctx.distributed else "")
 
         def run_shard() -> None:
-            with own_path.open("a", encoding="utf-8") as fh, \
-                    tqdm(total=len(prep.items) if not ctx.distributed else len(mine),
-                         initial=len(prep.items) - len(todo) if not ctx.distributed else 0,
-                         disable=not cfg.progress or not ctx.is_main, desc=label, unit="ep", file=sys.stderr) as bar:
+            log = AppendLog(own_path, header=rank_file_header(prep.identity) if ctx.distributed else None)
+            with log, tqdm(total=len(prep.items) if not ctx.distributed else len(mine),
+                           initial=len(prep.items) - len(todo) if not ctx.distributed else 0,
+                           disable=not cfg.progress or not ctx.is_main, desc=label, unit="ep",
+                           file=sys.stderr) as bar:
 
                 def on_result(result) -> None:
                     line = _score(prep.env, result)
-                    fh.write(json.dumps(line) + "\n")
-                    fh.flush()
+                    log.append(json.dumps(line) + "\n")
                     done[result.instr_id] = line
                     bar.update(1)
 
@@ -522,9 +672,8 @@ def _run_evaluation(cfg: EvalConfig, stream: Any, ctx: Any) -> EvalOutcome:
             return EvalOutcome(output=prep.output, episodes=len(prep.items), newly_run=len(mine), metrics=None)
         results_path = prep.output / RESULTS_FILE
         if ctx.distributed:
-            known = {item["instr_id"] for item in prep.items}
             for path in _rank_files(prep.output):
-                done.update(read_results_file(path, known, required).done)
+                done.update(_read_checked(prep, path, required, rank_file=True).done)
         ordered = [done[item["instr_id"]] for item in prep.items]
         canonical = _results_text(ordered).encode("utf-8")
         if not results_path.is_file() or results_path.read_bytes() != canonical:  # split order, whatever happened

@@ -11,7 +11,10 @@ scans of ``DATA/connectivity/scans.txt`` unless ``--scans``/``--viewpoints`` nar
 ``_sami`` faces). ``OUT`` ending in ``.h5``/``.hdf5`` gets the authors' HDF5 layout (one
 ``(36, H, W, 3)`` uint8 dataset per ``{scan}_{vp}``); any other ``OUT`` the MapGPT folder layout
 ``OUT/{scan}/{vp}/{view}.{ext}``. It is resumable: run the same command again after a kill and it
-finishes the missing viewpoints, ending byte-identical to an uninterrupted run.
+finishes the missing viewpoints, ending byte-identical to an uninterrupted run. A run holds an
+exclusive lock on ``OUT.lock`` (HDF5) or ``OUT/.tagavlm.lock`` (folders), as ``tagavlm eval`` does;
+an unreadable ``OUT.partial`` is started again with a message; a full disk stops the run with one
+line naming the file, and nothing half-written is kept as finished.
 
 ``downsize-skybox`` makes ``{vp}_skybox_small.jpg`` from the six ``{vp}_skybox{0..5}_sami.jpg`` faces
 as MatterSim's ``scripts/downsize_skybox.py`` does (area resize to 512 px, faces side by side, JPEG
@@ -20,6 +23,7 @@ quality 95), for every viewpoint whose strip is missing (all with ``--force``).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 from dataclasses import dataclass
@@ -47,6 +51,15 @@ PARTIAL_SUFFIX = ".partial"
 """HDF5 runs write ``OUT.partial`` and rename it to ``OUT`` when every viewpoint is in."""
 GIB = 1024 ** 3
 MIB = 1024 ** 2
+SKYBOX_FACE_PX = 2048
+"""Side of Matterport's raw ``_sami`` skybox faces (the small strips hold 512 px faces)."""
+MAX_VIEW_SIDE = 2 * SKYBOX_FACE_PX
+MAX_VIEW_PIXELS = SKYBOX_FACE_PX * SKYBOX_FACE_PX
+"""``--size`` bounds: beyond the faces' resolution a view only interpolates, and the 36 views of a
+viewpoint (rendered together, with float intermediates) would need many GiB."""
+LOCK_SUFFIX = ".lock"
+"""HDF5 runs hold an exclusive lock on ``OUT.lock`` (folder runs on ``OUT/.tagavlm.lock``), as eval does."""
+RUN_KIND = "render-views"
 
 
 # ----------------------------------------------------------------------------- shared
@@ -59,13 +72,27 @@ def _parse_size(text: str) -> tuple[int, int]:
         raise ConfigError(f"--size: expected WIDTHxHEIGHT such as 640x480, got {text!r}") from None
     if width < 1 or height < 1:
         raise ConfigError(f"--size: width and height must be positive, got {text!r}")
+    if max(width, height) > MAX_VIEW_SIDE or width * height > MAX_VIEW_PIXELS:
+        from tagavlm_plugin.constants import NUM_VIEWS
+
+        need = NUM_VIEWS * width * height * 3
+        raise ConfigError(f"--size: at most {MAX_VIEW_SIDE} px a side and {MAX_VIEW_PIXELS:,} pixels a view, got "
+                          f"{text!r} (a viewpoint's {NUM_VIEWS} views are rendered at once: {need / GIB:,.1f} GiB of "
+                          f"images alone; the skybox faces hold {SKYBOX_FACE_PX} px, so larger views add no detail)")
     return width, height
 
 
 def _scans(data_dir: Path, requested: list[str] | None) -> list[str]:
-    from harness_adapters.builtin.connectivity import CONNECTIVITY_SUFFIX, connectivity_dir, read_scan_list
+    from harness_adapters.builtin.connectivity import (
+        CONNECTIVITY_SUFFIX,
+        check_scan_id,
+        connectivity_dir,
+        read_scan_list,
+    )
 
     scans = requested if requested else read_scan_list(data_dir)
+    for scan in requested or ():
+        check_scan_id(scan, "--scans")
     for scan in scans:
         path = connectivity_dir(data_dir) / f"{scan}{CONNECTIVITY_SUFFIX}"
         if not path.is_file():
@@ -86,16 +113,27 @@ class _Job:
 
 def _jobs(data_dir: Path, skyboxes: Path, scans: list[str], viewpoints: list[str] | None) -> list[_Job]:
     """Every (included) viewpoint of ``scans`` (``--viewpoints`` filters), its skybox checked to exist."""
-    from harness_adapters.builtin.connectivity import CONNECTIVITY_SUFFIX, connectivity_dir, read_json_list
+    from harness_adapters.builtin.connectivity import (
+        CONNECTIVITY_SUFFIX,
+        check_pose_entry,
+        check_unique_ids,
+        connectivity_dir,
+        is_safe_id,
+        read_json_list,
+    )
     from tagavlm_plugin.skybox_renderer import detect_skybox_kind
 
+    for vp in viewpoints or ():  # ids become file paths: the eval path's safe-id check
+        if not is_safe_id(vp):
+            raise ValueError(f"--viewpoints: {vp!r} is not a viewpoint id of letters, digits, '_' and '-' "
+                             "(ids become file names; path separators and '..' are refused)")
     wanted = set(viewpoints) if viewpoints else None
     jobs: list[_Job] = []
     for scan in scans:
         path = connectivity_dir(data_dir) / f"{scan}{CONNECTIVITY_SUFFIX}"
-        for k, item in enumerate(read_json_list(path, "viewpoints")):
-            if not isinstance(item, dict) or "image_id" not in item or len(item.get("pose", ())) != 16:
-                raise ValueError(f"{path}: viewpoint #{k} has no image_id or no 16-number pose")
+        items = read_json_list(path, "viewpoints")
+        check_unique_ids(path, [check_pose_entry(path, k, item) for k, item in enumerate(items)])
+        for item in items:
             if not item.get("included", True) or (wanted is not None and item["image_id"] not in wanted):
                 continue
             jobs.append(_Job(scan, item["image_id"], tuple(float(v) for v in item["pose"])))
@@ -117,9 +155,36 @@ def _progress(total: int, initial: int, enabled: bool, unit: str, desc: str) -> 
 
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    """``path`` written whole or not at all (a full disk: one line naming it, no ``.tmp`` left)."""
+    from tagavlm_plugin.errors import writing
+
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+    with writing(path, partial=tmp):
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+
+
+class _UserErrorsCross:
+    """``func`` in a worker process, a user error re-raised as :class:`WorkerInputError` with its one-line
+    message: the parent's CLI can only judge an exception by its type (the worker's traceback is not
+    ours), so a deliberate ``ValueError`` there would otherwise read as an internal error."""
+
+    def __init__(self, func: Any) -> None:
+        self.func = func
+
+    def __call__(self, job: Any) -> Any:
+        from tagavlm_plugin.errors import is_user_error, user_message
+
+        try:
+            return self.func(job)
+        except Exception as exc:  # noqa: BLE001 - user errors cross as one line; bugs stay as they are
+            if is_user_error(exc):
+                raise WorkerInputError(user_message(exc)) from None
+            raise
+
+
+class WorkerInputError(ConfigError):
+    """A user error raised in a worker process (the same one-line refusal as with one worker)."""
 
 
 # ----------------------------------------------------------------------------- render-views
@@ -237,7 +302,7 @@ def _map(func: Any, jobs: list[_Job], settings: _RenderSettings, workers: int) -
 
     context = multiprocessing.get_context("spawn")  # torch is not fork-safe once its threads started
     with context.Pool(workers, initializer=_init_worker, initargs=(settings,)) as pool:
-        yield from pool.imap_unordered(func, jobs)
+        yield from pool.imap_unordered(_UserErrorsCross(func), jobs)
 
 
 def _size_line(jobs: list[_Job], width: int, height: int, layout: str) -> str:
@@ -272,10 +337,11 @@ def _create_hdf5_layout(path: Path, jobs: list[_Job], width: int, height: int, c
     import h5py
 
     from tagavlm_plugin.constants import NUM_VIEWS
+    from tagavlm_plugin.errors import writing
 
     tmp = path.with_name(path.name + ".tmp")
     shape = (NUM_VIEWS, height, width, 3)
-    with h5py.File(tmp, "w") as handle:
+    with writing(path, partial=tmp), h5py.File(tmp, "w") as handle:
         handle.attrs[HDF5_CHANNEL_ORDER_ATTR] = channel_order
         for job in jobs:
             dcpl = h5py.h5p.create(h5py.h5p.DATASET_CREATE)
@@ -290,35 +356,85 @@ def _create_hdf5_layout(path: Path, jobs: list[_Job], width: int, height: int, c
 def _run_hdf5(jobs: list[_Job], settings: _RenderSettings, workers: int, progress: bool) -> int:
     import h5py
 
+    from harness_adapters.builtin.evaluate import AppendLog
     from tagavlm_plugin.constants import NUM_VIEWS
+    from tagavlm_plugin.errors import writing
 
     output = Path(settings.output)
     partial = output.with_name(output.name + PARTIAL_SUFFIX)
     record = partial.with_name(partial.name + PROGRESS_SUFFIX)
+    keys = [job.key for job in jobs]
+    if partial.is_file():
+        layout = _read_partial_layout(partial)
+        if layout is None:  # not readable as HDF5 (cut short, overwritten): its records mean nothing
+            print(f"render-views: {partial} is damaged (not a readable HDF5 file); starting it again",
+                  file=sys.stderr, flush=True)
+            partial.unlink()
     if not partial.is_file():
         record.unlink(missing_ok=True)
         _create_hdf5_layout(partial, jobs, settings.width, settings.height, settings.channel_order)
-    keys = [job.key for job in jobs]
-    with h5py.File(partial, "r") as handle:
-        stored_keys, order = set(handle.keys()), handle.attrs.get(HDF5_CHANNEL_ORDER_ATTR)
-        shapes = {handle[key].shape for key in stored_keys}
+        layout = _read_partial_layout(partial)
+    stored_keys, order, shapes = layout
     if stored_keys != set(keys) or order != settings.channel_order or \
             shapes != {(NUM_VIEWS, settings.height, settings.width, 3)}:
         raise ConfigError(f"{partial}: an unfinished run with other viewpoints, size or channel order; "
                           "rerun it with its own flags or delete it (and its .progress file)")
-    done = set(record.read_text(encoding="utf-8").split()) if record.is_file() else set()
+    done = _finished_keys(record)
     todo = [job for job in jobs if job.key not in done]
     with _progress(len(jobs), len(jobs) - len(todo), progress, "vp", "render-views") as bar, \
-            h5py.File(partial, "r+") as handle, record.open("a", encoding="utf-8") as log:
+            h5py.File(partial, "r+") as handle, AppendLog(record) as log:
         for key, views in _map(_hdf5_job, todo, settings, workers):
-            handle[key].write_direct(views)
-            handle.flush()
-            log.write(key + "\n")
-            log.flush()
+            with writing(partial):  # a viewpoint is recorded as finished only once its bytes are in
+                handle[key].write_direct(views)
+                handle.flush()
+            log.append(key + "\n")
             bar.update(1)
     os.replace(partial, output)
     record.unlink(missing_ok=True)
     return len(todo)
+
+
+def _read_partial_layout(partial: Path) -> tuple[set[str], Any, set[tuple]] | None:
+    """(keys, channel order, dataset shapes) of an unfinished HDF5 file; ``None`` when h5py cannot read it."""
+    import h5py
+
+    try:
+        with h5py.File(partial, "r") as handle:
+            keys = set(handle.keys())
+            return keys, handle.attrs.get(HDF5_CHANNEL_ORDER_ATTR), {handle[key].shape for key in keys}
+    except (OSError, KeyError, ValueError):
+        return None
+
+
+def _finished_keys(record: Path) -> set[str]:
+    """Keys of the progress record, only whole lines (a line torn by a kill or a full disk is not a key)."""
+    if not record.is_file():
+        return set()
+    text = record.read_text(encoding="utf-8")
+    lines = text.split("\n")
+    return {line.strip() for line in lines[:-1] if line.strip()}
+
+
+@contextlib.contextmanager
+def _render_lock(output: Path, is_hdf5: bool) -> Iterator[None]:
+    """An exclusive lock for the run, as eval's (:func:`run_folder.lock_file`): a second process
+    rendering into the same ``OUT`` is refused with the holder's PID instead of corrupting it."""
+    from harness_adapters.builtin.run_folder import LOCK_FILENAME, lock_file
+
+    if is_hdf5:
+        output.parent.mkdir(parents=True, exist_ok=True)
+        lock_path = output.with_name(output.name + LOCK_SUFFIX)
+    else:
+        output.mkdir(parents=True, exist_ok=True)
+        lock_path = output / LOCK_FILENAME
+    fd = lock_file(lock_path, RUN_KIND, "--output")
+    try:
+        yield
+    finally:
+        os.ftruncate(fd, 0)
+        os.close(fd)
+        if is_hdf5 and output.exists():
+            lock_path.unlink(missing_ok=True)  # finished: nothing left to protect next to OUT
 
 
 def run_render_views(args: argparse.Namespace) -> int:
@@ -342,8 +458,9 @@ def run_render_views(args: argparse.Namespace) -> int:
     settings = _RenderSettings(str(skyboxes), width, height, float(args.vfov), args.channel_order, args.device,
                                str(output), None if is_hdf5 else args.image_format, threads)
     print(_size_line(jobs, width, height, "hdf5" if is_hdf5 else args.image_format), flush=True)
-    rendered = _run_hdf5(jobs, settings, args.workers, args.progress) if is_hdf5 else \
-        _run_folder(jobs, settings, args.workers, args.progress)
+    with _render_lock(output, is_hdf5):
+        rendered = _run_hdf5(jobs, settings, args.workers, args.progress) if is_hdf5 else \
+            _run_folder(jobs, settings, args.workers, args.progress)
     print(f"render-views: rendered {rendered:,} viewpoints ({len(jobs) - rendered:,} already done) -> {output}")
     return 0
 
@@ -359,10 +476,15 @@ def _sami_viewpoints(folder: Path) -> list[str]:
 
 
 def _downsize_job(job: tuple[str, str, str]) -> str:
+    from tagavlm_plugin.errors import writing
     from tagavlm_plugin.skybox_renderer import faces_to_strip, load_sami_faces, small_strip_path, write_strip_jpeg
 
     root, scan, viewpoint = job
-    write_strip_jpeg(faces_to_strip(load_sami_faces(root, scan, viewpoint)), small_strip_path(root, scan, viewpoint))
+    target = small_strip_path(root, scan, viewpoint)
+    strip = faces_to_strip(load_sami_faces(root, scan, viewpoint))
+    # write_strip_jpeg writes TARGET.tmp and renames it: on a full disk the strip is not left half-written.
+    with writing(target, partial=target.with_name(target.name + ".tmp")):
+        write_strip_jpeg(strip, target)
     return viewpoint
 
 
@@ -372,6 +494,10 @@ def run_downsize_skybox(args: argparse.Namespace) -> int:
     root = Path(args.skyboxes)
     if not root.is_dir():
         raise FileNotFoundError(f"--skyboxes: folder not found: {root}")
+    from harness_adapters.builtin.connectivity import check_scan_id
+
+    for scan in args.scans or ():
+        check_scan_id(scan, "--scans")
     scans = args.scans or sorted(p.name for p in root.iterdir() if (p / SKYBOX_SUBDIR).is_dir())
     jobs = []
     for scan in scans:
@@ -394,7 +520,7 @@ def run_downsize_skybox(args: argparse.Namespace) -> int:
             import multiprocessing
 
             with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
-                for _ in pool.imap_unordered(_downsize_job, jobs):
+                for _ in pool.imap_unordered(_UserErrorsCross(_downsize_job), jobs):
                     bar.update(1)
     print(f"downsize-skybox: wrote {len(jobs):,} _skybox_small.jpg strips under {root}")
     return 0
@@ -413,7 +539,9 @@ def add_render_views_command(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--scans", nargs="+", default=None, help="only these scans (default: scans.txt)")
     parser.add_argument("--viewpoints", nargs="+", default=None, help="only these viewpoints")
     parser.add_argument("--image-format", choices=IMAGE_FORMATS, default="jpg", help="folder layout's files")
-    parser.add_argument("--size", default=DEFAULT_SIZE, help="WIDTHxHEIGHT (default 640x480)")
+    parser.add_argument("--size", default=DEFAULT_SIZE,
+                        help=f"WIDTHxHEIGHT (default 640x480; at most {MAX_VIEW_SIDE} a side and "
+                             f"{MAX_VIEW_PIXELS:,} pixels)")
     parser.add_argument("--vfov", type=float, default=DEFAULT_VFOV_DEG, help="vertical field of view, degrees")
     parser.add_argument("--channel-order", choices=CHANNEL_ORDERS, default="rgb",
                         help="rgb (true colours) or bgr (MatterSim's arrays as the authors stored them)")
