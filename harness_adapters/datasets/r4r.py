@@ -32,6 +32,7 @@ from pathlib import Path
 import networkx as nx
 
 from tagavlm_plugin.config_utils import ConfigError
+from tagavlm_plugin.errors import writing
 
 from ..builtin.connectivity import Connectivity
 from ..builtin.episodes import AnnotationError, load_episodes_file, split_file
@@ -165,15 +166,12 @@ def check_output_file(output: Path, overwrite: bool) -> None:
 def write_r4r(items: list[dict], output: Path) -> None:
     """Write ``items`` as the published generator does, atomically (a temp file renamed into place).
 
-    A failed write (a full disk) removes the temp file and raises OSError naming ``output``: no torn
-    file is ever left where an R4R file is expected.
+    A failed write (a full disk) removes the temp file and raises ``errors.OutputWriteError`` naming
+    ``output``: no torn file is ever left where an R4R file is expected.
     """
-    output.parent.mkdir(parents=True, exist_ok=True)
     tmp = output.with_name(output.name + ".tmp")
-    try:
+    with writing(output, partial=tmp):
+        output.parent.mkdir(parents=True, exist_ok=True)
         with open(tmp, "w", encoding="utf-8") as handle:
             json.dump(items, handle, indent=2, sort_keys=True, separators=(",", ": "))
         os.replace(tmp, output)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise OSError(f"cannot write {output}: {exc.strerror or exc}") from None
