@@ -53,6 +53,23 @@ def read_json_file(path: str | os.PathLike, what: str, error: type[Exception] = 
         raise error(f"{path}: not valid JSON ({what}: {exc})") from None
 
 
+def relative_path_note(path: str | os.PathLike) -> str:
+    """`` (relative paths resolve against the current directory /x/y)`` for a relative ``path``, else ``""``.
+
+    The rule for every path in a config or on the command line: a relative path is taken from the
+    directory the command runs in (not from the YAML's folder), so a not-found error on a relative
+    path says which directory that was.
+    """
+    if Path(path).is_absolute():
+        return ""
+    return f" (relative paths resolve against the current directory {Path.cwd()})"
+
+
+def missing_path_message(field: str, path: str | os.PathLike, what: str = "not found", hint: str = "") -> str:
+    """``{field}: {what}: {path}`` + the relative-path note + ``; {hint}``: the one line for a missing input."""
+    return f"{field}: {what}: {path}{relative_path_note(path)}" + (f"; {hint}" if hint else "")
+
+
 def _own_roots() -> tuple[Path, ...]:
     return tuple(Path(__file__).resolve().parent.parent / name for name in OWN_PACKAGES)
 

@@ -128,10 +128,12 @@ def probe_decisions(model: Any, tokenizer: Any, image_store: Any, sap_paths: Seq
                     rows_per_forward: int = 32, progress: bool = False) -> DecisionReport:
     """Accuracy of ``model`` on up to ``max_samples`` SAP samples drawn (seeded) from ``sap_paths``.
 
-    ``progress``: a progress bar over the samples (stderr, shown only when it is a terminal).
+    ``progress``: a progress bar over the samples (stderr, shown only when it is a terminal), and
+    progress lines on stdout when that is not a terminal (``tagavlm_plugin.progress``).
     """
     from tqdm.auto import tqdm
 
+    from tagavlm_plugin.progress import ProgressLines
     from tagavlm_plugin.training.collator import SapCollator
     from tagavlm_plugin.training.dataset import SapDataset
 
@@ -147,7 +149,9 @@ def probe_decisions(model: Any, tokenizer: Any, image_store: Any, sap_paths: Seq
         chosen = order[:max_samples]
         report = DecisionReport(split=split, samples=len(chosen),
                                 counts={m: {k: DecisionCounts() for k in KINDS} for m in modes})
-        for index in tqdm(chosen, desc="decisions", unit="sample", disable=None if progress else True):
+        lines = ProgressLines("decisions", len(chosen), unit="sample", enabled=None if progress else False)
+        for done, index in enumerate(tqdm(chosen, desc="decisions", unit="sample",
+                                          disable=None if progress else True), start=1):
             example = dataset[index]
             prompt = example.prompt
             targets = list(prompt.valid_targets.values())  # stop (None) first
@@ -175,6 +179,7 @@ def probe_decisions(model: Any, tokenizer: Any, image_store: Any, sap_paths: Seq
                 best = max(range(len(answers)), key=lambda i: (scores[mode][i], -i))
                 for kind in kinds:
                     report.counts[mode][kind].add(best == label, len(answers))
+            lines.update(done)
         return report
     finally:
         dataset.close()

@@ -136,7 +136,7 @@ def make_validation_callback(config, data_dir: Path | None):
 
 
 def run_train_command(args: argparse.Namespace) -> int:
-    from harness_adapters.builtin.run_folder import open_run_folder
+    from harness_adapters.builtin.run_folder import is_main_process, open_run_folder
     from tagavlm_plugin.config_utils import ConfigError, load_config
     from tagavlm_plugin.training import recipe as recipe_module
     from tagavlm_plugin.training.config import TrainConfig
@@ -147,6 +147,7 @@ def run_train_command(args: argparse.Namespace) -> int:
 
     try:
         config = load_config(TrainConfig, args.config, args.overrides)
+        recipe_module.check_train_inputs(config)  # a missing input is named before any folder is made
         validate = make_validation_callback(config, args.data_dir)
     except (ConfigError, ValueError, FileNotFoundError) as exc:
         print(f"tagavlm train: error: {exc}", file=sys.stderr)
@@ -157,15 +158,20 @@ def run_train_command(args: argparse.Namespace) -> int:
         print(f"tagavlm train: {exc}", file=sys.stderr)
         return 2
     recipe = recipe_module.SapRecipe(config, validate=validate)
+    finished = False
     try:
         recipe.setup()
         recipe.train()
+        finished = True
     except ConfigError as exc:
         print(f"tagavlm train: error: {exc}", file=sys.stderr)
         return 2
     finally:
         recipe.cleanup()
-        folder.close()
+        # a run that fails leaves no lock file in a folder it created (nor the folder, when still empty)
+        folder.close(keep=finished)
+    if is_main_process():
+        print(f"wrote {Path(config.checkpoint.output_dir) / recipe_module.FINAL_DIRNAME}", flush=True)
     return 0
 
 

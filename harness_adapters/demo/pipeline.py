@@ -290,12 +290,23 @@ def _fresh(folder: Path) -> Path:
 
 
 # --------------------------------------------------------------------------- phases
-def ensure_world_cached(cfg: DemoConfig, cache: Path) -> Any:
-    """The world of ``cfg.world`` under ``cache/world/{fingerprint}`` (generated when missing)."""
+def ensure_world_cached(cfg: DemoConfig, cache: Path, log: Log | None = None) -> Any:
+    """The world of ``cfg.world`` under ``cache/world/{fingerprint}`` (generated when missing);
+    ``log`` gets a ``world: house k/n ... ETA`` line every ``DEFAULT_EVERY_S`` seconds while it renders."""
     from harness_adapters.synthetic.world import ensure_world
+    from tagavlm_plugin.progress import ProgressLines
 
     workers = max(1, min(MAX_RENDER_WORKERS, os.cpu_count() or 1))  # the files do not depend on it
-    return ensure_world(cache / "world" / cfg.world.fingerprint(), cfg.world, workers=workers)
+    lines: ProgressLines | None = None
+
+    def progress(done: int, total: int) -> None:
+        nonlocal lines
+        if lines is None:
+            lines = ProgressLines("world", total, unit="house", enabled=True, emit=log)
+        lines.update(done)
+
+    return ensure_world(cache / "world" / cfg.world.fingerprint(), cfg.world, workers=workers,
+                        progress=progress if log is not None else None)
 
 
 def ensure_sap_samples(world: Any, cache: Path) -> tuple[Path, bool]:
@@ -654,7 +665,7 @@ def _run_demo(cfg: DemoConfig, retrain: bool, log: Log) -> DemoResult:
     name, t0 = phase("world", f"world: {cfg.world.seen_houses} seen + {cfg.world.unseen_houses} unseen houses "
                               f"(cache {cache})")
     world_was_cached = (cache / "world" / cfg.world.fingerprint() / "world.json").is_file()
-    world = ensure_world_cached(cfg, cache)
+    world = ensure_world_cached(cfg, cache, log)
     timings[name], cached[name] = time.perf_counter() - t0, world_was_cached
 
     name, t0 = phase("sap", f"sap: samples of {world.num_paths['train']} train paths")

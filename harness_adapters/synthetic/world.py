@@ -26,7 +26,7 @@ import math
 import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Iterable
+from typing import Callable, Iterable
 
 import networkx as nx
 import numpy as np
@@ -276,12 +276,13 @@ def _render_house(job: tuple[WorldConfig, int, str]) -> None:
 
 
 def generate_world(out_dir: str | os.PathLike, cfg: WorldConfig | None = None, *, images: bool = True,
-                   workers: int = 1) -> WorldInfo:
+                   workers: int = 1, progress: Callable[[int, int], None] | None = None) -> WorldInfo:
     """Write the world described by ``cfg`` under ``out_dir`` (see the module docstring).
 
     ``images=False`` skips rendering (connectivity and annotations only, for fast graph tests).
     ``workers > 1`` renders houses in that many processes; the files are the same either way,
-    because every house is a function of ``(seed, index)`` alone.
+    because every house is a function of ``(seed, index)`` alone. ``progress(done, total)`` is
+    called after each house is rendered (rendering is nearly all of the time).
     """
     cfg = cfg or WorldConfig()
     if workers < 1:
@@ -327,10 +328,14 @@ def generate_world(out_dir: str | os.PathLike, cfg: WorldConfig | None = None, *
             from concurrent.futures import ProcessPoolExecutor
 
             with ProcessPoolExecutor(max_workers=workers) as pool:
-                list(pool.map(_render_house, jobs))
+                for done, _ in enumerate(pool.map(_render_house, jobs), start=1):  # in order, as each finishes
+                    if progress is not None:
+                        progress(done, len(jobs))
         else:
-            for job in jobs:
+            for done, job in enumerate(jobs, start=1):
                 _render_house(job)
+                if progress is not None:
+                    progress(done, len(jobs))
 
     all_scans = [s for split in ("train", "val_unseen") for s in scans[split]]
     (conn_dir / "scans.txt").write_text("".join(f"{s}\n" for s in all_scans), encoding="utf-8")
@@ -361,16 +366,18 @@ def load_world(out_dir: str | os.PathLike) -> WorldInfo:
     )
 
 
-def ensure_world(out_dir: str | os.PathLike, cfg: WorldConfig | None = None, workers: int = 1) -> WorldInfo:
+def ensure_world(out_dir: str | os.PathLike, cfg: WorldConfig | None = None, workers: int = 1,
+                 progress: Callable[[int, int], None] | None = None) -> WorldInfo:
     """Reuse the world in ``out_dir`` when it was generated (with images) from the same config,
-    else generate it; the demo calls this so a second run skips generation."""
+    else generate it (``progress``: as :func:`generate_world`'s); the demo calls this so a second
+    run skips generation."""
     cfg = cfg or WorldConfig()
     meta_path = Path(out_dir) / "world.json"
     if meta_path.is_file():
         meta = json.loads(meta_path.read_text(encoding="utf-8"))
         if meta.get("fingerprint") == cfg.fingerprint() and meta.get("images"):
             return load_world(out_dir)
-    return generate_world(out_dir, cfg, workers=workers)
+    return generate_world(out_dir, cfg, workers=workers, progress=progress)
 
 
 def export_hdf5_views(out_dir: str | os.PathLike, h5_path: str | os.PathLike) -> Path:

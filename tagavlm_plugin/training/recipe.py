@@ -29,6 +29,7 @@ import json
 import math
 import os
 import shutil
+import sys
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -41,6 +42,7 @@ import torch.nn.functional as F
 from ..config_utils import ConfigError, to_dict
 from ..image_stores import ImageStore, open_image_store
 from ..modeling import IGNORE_INDEX, TagaVLMForConditionalGeneration
+from ..progress import ProgressLines, is_terminal
 from .collator import SapBatch, SapCollator
 from .config import TrainConfig
 from .dataset import GlobalBatchPlan, SapDataset
@@ -173,6 +175,38 @@ def checkpoint_dirs(output_dir: Path) -> list[Path]:
     return sorted(found, key=lambda p: int(p.name[len(CHECKPOINT_PREFIX):]))
 
 
+INIT_FROM_HINT = ("a checkpoint folder in our format: `tagavlm convert SRC DST` writes one from a released or "
+                  "base checkpoint (stage 1), a stage-1 run writes its final/ (stage 2)")
+STORE_PATH_FIELDS = ("path", "views_path", "skybox_root", "connectivity")
+"""``ImageStoreConfig`` fields naming a file or folder the store reads."""
+
+
+def check_train_inputs(cfg: TrainConfig) -> None:
+    """Refuse, naming the config field, an input the run would read that does not exist: the base
+    checkpoint, the tokenizer, the SAP samples, the image store's files. Called before anything is
+    built or written (the CLI calls it before creating ``checkpoint.output_dir``)."""
+    from ..errors import missing_path_message
+
+    m = cfg.model
+    if m.init_from is not None:
+        if not Path(m.init_from).is_dir():
+            raise ConfigError(missing_path_message("model.init_from", m.init_from, "folder not found", INIT_FROM_HINT))
+        if not (Path(m.init_from) / "config.json").is_file():
+            raise ConfigError(missing_path_message("model.init_from", m.init_from, "no checkpoint (config.json) in",
+                                                   INIT_FROM_HINT))
+    if m.tokenizer is not None and not Path(m.tokenizer).is_dir():
+        raise ConfigError(missing_path_message("model.tokenizer", m.tokenizer, "folder not found"))
+    for i, path in enumerate(cfg.data.train):
+        if not Path(path).exists():
+            raise ConfigError(missing_path_message(f"data.train[{i}]", path, "SAP samples not found",
+                                                   "build them with `tagavlm build-sap`"))
+    store = cfg.data.image_store
+    for name in STORE_PATH_FIELDS:
+        path = getattr(store, name, None)
+        if path is not None and not Path(path).exists():
+            raise ConfigError(missing_path_message(f"data.image_store.{name}", path, "not found"))
+
+
 def _cpu_only() -> bool:
     """No accelerator device: accelerate must then be told to run (and distribute, with gloo) on CPU."""
     return not torch.accelerator.is_available()
@@ -267,7 +301,8 @@ class SapRecipe:
                 "model.tokenizer: required with model.preset (a folder written by tokenizer.save_pretrained)"
             )
         if not Path(path).is_dir():
-            raise ConfigError(f"model.tokenizer: folder not found: {path}")
+            field = "model.tokenizer" if m.tokenizer is not None else "model.init_from"
+            raise ConfigError(f"{field}: folder not found: {path}")
         return AutoTokenizer.from_pretrained(str(path))
 
     def _build_model(self, tokenizer) -> TagaVLMForConditionalGeneration:
@@ -309,6 +344,7 @@ class SapRecipe:
         from accelerate.utils import set_seed
 
         cfg = self.config
+        check_train_inputs(cfg)
         world_size = PartialState(cpu=_cpu_only()).num_processes
         accumulation = cfg.resolve_accumulation(world_size)
         if cfg.validation.every_steps and cfg.distributed.strategy == "fsdp":
@@ -429,6 +465,9 @@ class SapRecipe:
             # disable=None: the bar (steps, loss, samples/s, ETA) is drawn only when stderr is a terminal
             bar = tqdm(total=cfg.max_steps, initial=self.state.step, unit="step", desc="train", dynamic_ncols=True,
                        disable=None)
+        # stdout not a terminal (a file, `| tee`, a scheduler's log): one line per metrics record instead
+        lines = ProgressLines("train", cfg.max_steps, unit="step", initial=self.state.step,
+                              enabled=acc.is_main_process and not is_terminal(sys.stdout))
         window_loss = window_tokens = 0.0
         window_samples, window_start = 0, time.perf_counter()
         run_samples, run_start = 0, window_start
@@ -475,7 +514,7 @@ class SapRecipe:
             done = self.state.step == cfg.max_steps
             if self.state.step % cfg.logging.log_every_steps == 0 or done:
                 elapsed = time.perf_counter() - window_start
-                self._log({
+                record = {
                     "step": self.state.step,
                     "epoch": round(self.plan.epoch_of(self.state.step), 6),
                     "loss": window_loss / max(window_tokens, 1.0),
@@ -483,7 +522,11 @@ class SapRecipe:
                     "grad_norm": None if grad_norm is None else float(grad_norm),
                     "samples_per_s": window_samples / elapsed if elapsed > 0 else None,
                     "tokens_seen": self.state.tokens_seen,
-                })
+                }
+                self._log(record)
+                rate = record["samples_per_s"]
+                lines.update(self.state.step, {"loss": f"{record['loss']:.4f}", "lr": f"{record['lr']:.2e}",
+                                               "samples/s": "-" if rate is None else f"{rate:.3g}"}, force=True)
                 window_loss = window_tokens = 0.0
                 window_samples, window_start = 0, time.perf_counter()
             if self.validate is not None and cfg.validation.every_steps and (

@@ -95,7 +95,7 @@ def _centre(image: np.ndarray) -> np.ndarray:
 def _ref_dir(data_dir: Path) -> Path:
     folder = data_dir / REF_SUBDIR / REF_VIEWPOINT
     if not (folder / "meta.json").is_file():
-        pytest.skip(f"MatterSim render reference not found at {folder}")
+        pytest.skip(f"MatterSim render reference not found at {folder} (part of the data TAGAVLM_DATA_DIR names)")
     return folder
 
 

@@ -55,7 +55,7 @@ def _random_rotation(rng: np.random.Generator) -> np.ndarray:
 def test_fast_equals_torch_on_the_reference_strips(data_dir: Path, variant: str) -> None:
     folder = data_dir / REF_SUBDIR / REF_VIEWPOINT
     if not folder.is_dir():
-        pytest.skip(f"MatterSim render reference not found at {folder}")
+        pytest.skip(f"MatterSim render reference not found at {folder} (part of the data TAGAVLM_DATA_DIR names)")
     pose = json.loads((folder / "meta.json").read_text())["pose_row_major_4x4"]
     with Image.open(folder / f"input_{variant}_decoded.png") as img:
         texture = CubeTexture.from_strip(np.asarray(img.convert("RGB")))
