@@ -54,7 +54,8 @@ from transformers import DynamicCache
 from .agent_api import Action, Episode, NavAgent
 from .config_utils import ConfigError, load_config, read_yaml
 from .constants import MAX_DECISIONS
-from .image_stores import ImageStore, ImageStoreConfig, node_image, open_image_store
+from .errors import missing_path_message
+from .image_stores import STORE_PATH_FIELDS, ImageStore, ImageStoreConfig, node_image, open_image_store
 from .processing import TagaVLMProcessor
 from .prompt import (
     ANSWER_END,
@@ -349,9 +350,14 @@ class TagaVLMAgent(NavAgent):
         if config.checkpoint is None:
             raise ConfigError("checkpoint: a local checkpoint folder is required to build TagaVLM")
         if not Path(config.checkpoint).is_dir():
-            raise ConfigError(f"checkpoint: {config.checkpoint} is not a folder")
+            hint = f"a released checkpoint loads as it is or converted: `tagavlm convert SRC {config.checkpoint}`"
+            raise ConfigError(missing_path_message("checkpoint", config.checkpoint, "folder not found", hint))
         if config.tokenizer is not None and not Path(config.tokenizer).is_dir():
-            raise ConfigError(f"tokenizer: {config.tokenizer} is not a folder")
+            raise ConfigError(missing_path_message("tokenizer", config.tokenizer, "folder not found"))
+        for name in STORE_PATH_FIELDS:
+            path = getattr(config.image_store, name, None)
+            if path is not None and not Path(path).exists():
+                raise ConfigError(missing_path_message(f"image_store.{name}", path))
         from .checkpoints import load_tagavlm, load_tokenizer
 
         image_store = open_image_store(config.image_store)  # fail on a bad path before loading weights

@@ -670,3 +670,8 @@ def open_image_store(cfg: ImageStoreConfig) -> ImageStore:
     if cfg.cache_size > 0:
         store = CachedImageStore(store, max_items=cfg.cache_size)
     return store
+
+
+STORE_PATH_FIELDS = ("path", "views_path", "skybox_root", "connectivity")
+""":class:`ImageStoreConfig` fields naming a file or folder the store reads (what a config check
+names, e.g. ``data.image_store.path``, when one does not exist)."""

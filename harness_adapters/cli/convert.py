@@ -51,6 +51,13 @@ def add_convert_command(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_convert(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from tagavlm_plugin.config_utils import ConfigError
+    from tagavlm_plugin.errors import missing_path_message
+
+    if not Path(args.src).is_dir():  # said at once, before the seconds of torch / transformers imports
+        raise ConfigError(missing_path_message("SRC", args.src, "folder not found"))
     import torch
 
     from tagavlm_plugin.checkpoints import convert_checkpoint

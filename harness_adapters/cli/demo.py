@@ -111,13 +111,14 @@ def add_demo_command(subparsers: argparse._SubParsersAction) -> argparse.Argumen
 
 
 def run_demo_command(args: argparse.Namespace) -> int:
-    from harness_adapters.demo.pipeline import load_demo_config, run_demo
+    from harness_adapters.demo.pipeline import load_demo_config, run_demo, weights_build, weights_build_line
 
     config = load_demo_config(args.config, args.overrides, cache_dir=args.cache, output_dir=args.output)
     result = run_demo(config, retrain=args.retrain)
     print()
     print(result.table_markdown)
     print()
+    print(weights_build_line(weights_build(config)))
     print(f"report: {result.report.html}")
     return 0
 

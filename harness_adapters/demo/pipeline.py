@@ -608,6 +608,39 @@ def interval_cells(paired: Any) -> dict[str, dict[str, str]]:
     return {agent: {column: iv.text() for column, iv in ivs.items()} for agent, ivs in paired.paired.items()}
 
 
+def weights_build(cfg: DemoConfig) -> dict[str, Any]:
+    """What fixes the trained weights besides the config: the torch build and the instruction set its
+    CPU kernels use (``torch.backends.cpu.get_cpu_capability()``: ``AVX2``, ``AVX512``, ...), at
+    ``train.threads`` threads. Another build or instruction set changes them by float rounding; the core
+    count does not. Recorded in the report so two demo tables can be compared."""
+    import platform
+
+    import torch
+
+    return {"torch": torch.__version__, "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "cpu": _cpu_model() or platform.machine(), "train_threads": cfg.train.threads}
+
+
+def _cpu_model() -> str:
+    """The CPU's model name (Linux ``/proc/cpuinfo``; empty elsewhere)."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return ""
+
+
+def weights_build_line(build: dict[str, Any]) -> str:
+    """One sentence naming :func:`weights_build`'s fields (the report's note and the CLI's last lines)."""
+    return (f"Weights trained with torch {build['torch']}, CPU capability {build['cpu_capability']} "
+            f"({build['cpu']}), {build['train_threads']} thread(s); another torch build or instruction set "
+            "trains other weights (float rounding), so compare tables byte for byte only between runs that "
+            "print the same line.")
+
+
 def write_demo_report(cfg: DemoConfig, world: Any, metrics: dict[str, dict[str, Any]], runs: Path,
                       extra: dict[str, Any], paired: Any = None) -> Any:
     """The report folder from the evaluation runs (episode maps of the full model)."""
@@ -629,6 +662,8 @@ def write_demo_report(cfg: DemoConfig, world: Any, metrics: dict[str, dict[str, 
         f"{len(world.scans[EVAL_SPLIT])} unseen evaluation houses, {metrics[shown]['episodes']} "
         f"{EVAL_SPLIT} episodes. Rates x100, lengths in metres.",
     ]
+    if "build" in extra:
+        notes.append(weights_build_line(extra["build"]))
     if paired is not None:
         notes.append(f"Δ columns: difference from {paired.reference} on the same episodes with a paired bootstrap "
                      f"95% interval that resamples paths (a path's instructions are not independent).")
@@ -698,7 +733,7 @@ def _run_demo(cfg: DemoConfig, retrain: bool, log: Log) -> DemoResult:
     paired = paired_against_reference(runs, list(metrics))
     extra = {"config": to_dict(cfg), "world_fingerprint": world.fingerprint, "timings_s": timings,
              "cached": cached, "checkpoints": {k: str(v) for k, v in checkpoints.items()},
-             "paired": paired.to_dict() if paired is not None else None}
+             "paired": paired.to_dict() if paired is not None else None, "build": weights_build(cfg)}
     report = write_demo_report(cfg, world, metrics, runs, extra, paired)
     timings[name] = time.perf_counter() - t0
     table = markdown_table({agent: table_row(m, source=f"metrics of {agent}") for agent, m in metrics.items()},
@@ -710,5 +745,5 @@ def _run_demo(cfg: DemoConfig, retrain: bool, log: Log) -> DemoResult:
 __all__ = [
     "DEFAULT_DEMO_CONFIG", "DemoConfig", "DemoEvalSection", "DemoModelSection", "DemoResult", "DemoTrainSection",
     "ensure_trained", "load_demo_config", "paired_against_reference", "pick_episodes", "run_demo", "train_config",
-    "train_run_dir", "train_variants", "usable_cores",
+    "train_run_dir", "train_variants", "usable_cores", "weights_build", "weights_build_line",
 ]

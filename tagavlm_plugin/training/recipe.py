@@ -40,7 +40,8 @@ import torch
 import torch.nn.functional as F
 
 from ..config_utils import ConfigError, to_dict
-from ..image_stores import ImageStore, open_image_store
+from ..errors import missing_path_message
+from ..image_stores import STORE_PATH_FIELDS, ImageStore, open_image_store
 from ..modeling import IGNORE_INDEX, TagaVLMForConditionalGeneration
 from ..progress import ProgressLines, is_terminal
 from .collator import SapBatch, SapCollator
@@ -177,16 +178,12 @@ def checkpoint_dirs(output_dir: Path) -> list[Path]:
 
 INIT_FROM_HINT = ("a checkpoint folder in our format: `tagavlm convert SRC DST` writes one from a released or "
                   "base checkpoint (stage 1), a stage-1 run writes its final/ (stage 2)")
-STORE_PATH_FIELDS = ("path", "views_path", "skybox_root", "connectivity")
-"""``ImageStoreConfig`` fields naming a file or folder the store reads."""
 
 
 def check_train_inputs(cfg: TrainConfig) -> None:
     """Refuse, naming the config field, an input the run would read that does not exist: the base
     checkpoint, the tokenizer, the SAP samples, the image store's files. Called before anything is
     built or written (the CLI calls it before creating ``checkpoint.output_dir``)."""
-    from ..errors import missing_path_message
-
     m = cfg.model
     if m.init_from is not None:
         if not Path(m.init_from).is_dir():

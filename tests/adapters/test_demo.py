@@ -170,6 +170,11 @@ def test_reduced_demo_end_to_end_then_from_cache(tmp_path):
     assert set(saved["table"]) == set(agents) and saved["run"]["world_fingerprint"]
     assert "| tagavlm " in report.table_md.read_text() and "ΔSPL vs random" in report.table_md.read_text()
     assert set(saved["run"]["paired"]["paired"]) == set(agents) - {"random"}
+    import torch
+
+    build = saved["run"]["build"]  # what fixes the weights, in the report (README: "The demo")
+    assert build["cpu_capability"] == torch.backends.cpu.get_cpu_capability() and build["torch"] == torch.__version__
+    assert f"CPU capability {build['cpu_capability']}" in report.html.read_text()
     assert_not_blank(report.bars_png, (400, 300))
     assert len(report.episode_pngs) == 2
     for png in report.episode_pngs:
@@ -193,6 +198,8 @@ def test_variants_train_one_after_the_other_when_parallel_is_off(tmp_path):
     messages: list[str] = []
     result = run_demo(cfg, log=messages.append)
     assert not any("at the same time" in m for m in messages)
+    world_lines = [m for m in messages if m.startswith("world: house ")]  # progress while the houses render
+    assert world_lines and world_lines[-1].startswith("world: house 3/3"), messages
     assert [m for m in messages if m.startswith("train: ")] == [
         f"train: {v}, 2 steps of 4 samples" for v in MODEL_VARIANTS]
     for variant in MODEL_VARIANTS:
