@@ -26,8 +26,11 @@ import argparse
 import contextlib
 import functools
 import io
+import os
 import re
 import shlex
+import subprocess
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -229,6 +232,8 @@ def read_paths(cmd: Command, args: argparse.Namespace) -> list[str]:
         paths += [str(v) for v in (parsed if isinstance(parsed, list) else [parsed]) if v is not None]
     if args.command == "convert":
         paths.append(str(args.src))
+    if args.command == "compare":
+        paths += [str(path) for path in args.inputs]
     if cmd.launcher_config is not None:
         paths.append(cmd.launcher_config)
     return paths
@@ -376,3 +381,197 @@ def test_files_a_shipped_config_reads_must_be_named_in_the_prose():
 def test_python_blocks_are_not_commands():
     text = "```python\nfrom harness_adapters.duet import TagaVLMDuetAgent  # tagavlm eval --bogus\n```\n"
     assert check_readme(text) == ([], [])
+
+
+# ------------------------------------------------------------------ running the README's data-free blocks
+ACTIVATION = "source .venv/bin/activate"
+"""The README's activation step. Activating puts the venv's ``bin/`` first on ``PATH``; the runner does
+the same with the folder of the interpreter running the tests (``make test`` runs ``.venv/bin/python``)."""
+SHIPPED_DIRS = ("eval_configs",)
+"""Repository folders a data-free command may read (linked into the folder the commands run in)."""
+NOT_RUN = {"demo": "the full demo takes 10-20 min; tests/adapters/test_demo.py runs it at CI size"}
+SETUP_LINE = re.compile(r"^python -(?:c |m harness_adapters\.synthetic )")
+"""The non-``tagavlm`` lines that write the toy inputs (the synthetic world, the test checkpoint)."""
+MUST_RUN = ("eval", "decisions", "build-sap", "train")
+"""Subcommands the data-free blocks include (so the runner cannot pass by finding nothing to run)."""
+COMMAND_TIMEOUT_S = 900
+
+
+@dataclass
+class Step:
+    """One README line the runner executes, and the paths it writes."""
+
+    line_no: int
+    text: str
+    command: Command | None
+    writes: list[str]
+
+
+def _shipped(path: str) -> bool:
+    return Path(path).parts[:1] in [(d,) for d in SHIPPED_DIRS] and (REPO_ROOT / path).exists()
+
+
+def runnable_steps(text: str) -> list[Step]:
+    """The code-block lines that need no external data, in README order: the setup lines, and every
+    ``tagavlm`` command (no launcher, no placeholder, not in :data:`NOT_RUN`) whose inputs are shipped
+    configs or written by an earlier runnable line."""
+    scan = scan_readme(text)
+    entries = sorted([(c.line_no, c.text, c) for c in scan.commands]
+                     + [(no, line.strip(), None) for no, line in scan.other_lines], key=lambda e: e[0])
+    local: set[str] = set()
+    steps: list[Step] = []
+    for no, line, cmd in entries:
+        if cmd is None:
+            if SETUP_LINE.match(line):
+                steps.append(Step(no, line, None, [_norm(m) for m in PATH_LIKE.findall(line)]))
+                local.update(steps[-1].writes)
+            continue
+        head = Path(shlex.split(line, comments=True)[0]).name
+        if head in LAUNCHERS or "$" in line or PLACEHOLDER_PREFIX in line or cmd.argv[0] in NOT_RUN:
+            continue
+        args = parse(cmd.argv)
+        try:
+            inputs = read_paths(cmd, args) + config_inputs(args)
+        except (ConfigError, FileNotFoundError, ValueError):
+            continue  # test_every_readme_command_parses... reports it
+        if all(_shipped(path) or _covered(path, local) for path in inputs):
+            steps.append(Step(no, line, cmd, [_norm(p) for p in written_paths(cmd, args)]))
+            local.update(steps[-1].writes)
+    return steps
+
+
+def activated_env() -> dict[str, str]:
+    """The environment after the README's activation step (and this checkout's code importable)."""
+    env = dict(os.environ)
+    env["PATH"] = str(Path(sys.executable).parent) + os.pathsep + env.get("PATH", "")
+    env["PYTHONPATH"] = str(REPO_ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    return env
+
+
+@pytest.fixture(scope="module")
+def readme_run(tmp_path_factory) -> tuple[Path, dict[int, str]]:
+    """Run the README's data-free lines, as written, one shell each, in a fresh folder holding only the
+    shipped configs; returns the folder and each line's stdout (a file: not a terminal)."""
+    if not (Path(sys.executable).parent / "tagavlm").exists():
+        pytest.skip(f"no tagavlm console script next to {sys.executable}: install the package (make install)")
+    cwd = tmp_path_factory.mktemp("readme")
+    for name in SHIPPED_DIRS:
+        (cwd / name).symlink_to(REPO_ROOT / name)
+    env = activated_env()
+    outputs: dict[int, str] = {}
+    for step in runnable_steps(README.read_text(encoding="utf-8")):
+        out_path = cwd / f".stdout_{step.line_no}"
+        with open(out_path, "w", encoding="utf-8") as out:
+            proc = subprocess.run(["bash", "-c", step.text], cwd=cwd, env=env, stdout=out, stderr=subprocess.PIPE,
+                                  text=True, timeout=COMMAND_TIMEOUT_S)
+        outputs[step.line_no] = out_path.read_text(encoding="utf-8")
+        assert proc.returncode == 0, (f"README line {step.line_no} ({step.text[:80]}) exited {proc.returncode}:\n"
+                                      f"{outputs[step.line_no][-2000:]}\n{proc.stderr[-3000:]}")
+        missing = [path for path in step.writes if not (cwd / path).exists()]
+        assert not missing, f"README line {step.line_no} did not write {missing}"
+    return cwd, outputs
+
+
+def test_the_readme_activates_the_venv_before_its_first_command():
+    text = README.read_text(encoding="utf-8")
+    scan = scan_readme(text)
+    lines = text.splitlines()
+    activation = next((i for i, line in enumerate(lines, start=1) if ACTIVATION in line), None)
+    assert activation is not None, f"the README never says `{ACTIVATION}`"
+    assert activation < min(cmd.line_no for cmd in scan.commands)
+
+
+def test_the_data_free_blocks_are_the_toy_path():
+    steps = runnable_steps(README.read_text(encoding="utf-8"))
+    ran = {step.command.argv[0] for step in steps if step.command is not None}
+    assert set(MUST_RUN) <= ran, f"the runner finds only {sorted(ran)} to run"
+    assert sum(step.command is None for step in steps) == 2  # the synthetic world and the test checkpoint
+
+
+def test_readme_data_free_blocks_run_as_written(readme_run):
+    """The toy path end to end; ``train`` and ``decisions`` with stdout to a file print progress lines,
+    and ``train`` says where the model went."""
+    cwd, outputs = readme_run
+    steps = {step.line_no: step for step in runnable_steps(README.read_text(encoding="utf-8"))}
+    for no, out in outputs.items():
+        cmd = steps[no].command
+        if cmd is None:
+            continue
+        if cmd.argv[0] == "train":
+            args = parse(cmd.argv)
+            final = f"{_set_values(_overrides(args), ('checkpoint.output_dir',))[-1]}/final"
+            assert re.search(r"^train: step (\d+)/\1 \| loss \d+\.\d+ \| lr \S+ \| samples/s \S+ .*\| ETA ",
+                             out, re.M), out
+            assert out.rstrip().splitlines()[-1] == f"wrote {final}", out
+            assert (cwd / final / "config.json").is_file()
+        if cmd.argv[0] == "decisions":
+            assert re.search(r"^decisions: sample (\d+)/\1 \|", out, re.M), out
+
+
+def _cli(cwd: Path, monkeypatch, capsys, line: str) -> tuple[int, str]:
+    """Run a README-style ``tagavlm`` line in-process from ``cwd``: (exit status, stderr)."""
+    from harness_adapters.cli import main
+
+    monkeypatch.chdir(cwd)
+    capsys.readouterr()
+    code = main(shlex.split(line)[1:])
+    return code, capsys.readouterr().err.strip()
+
+
+RELATIVE = "(relative paths resolve against the current directory {cwd})"
+
+
+def test_training_without_its_inputs_names_the_field_and_leaves_no_folder(readme_run, monkeypatch, capsys):
+    cwd, _ = readme_run
+    code, err = _cli(cwd, monkeypatch, capsys, "tagavlm train --config eval_configs/train_stage1_r2r_aug.yaml")
+    assert code == 2
+    assert err.startswith("tagavlm train: error: model.init_from: folder not found: checkpoints/llava-ov-0.5b-tagavlm "
+                          + RELATIVE.format(cwd=cwd)), err
+    assert "tagavlm convert" in err and not (cwd / "runs" / "train_stage1_r2r_aug").exists()
+    code, err = _cli(cwd, monkeypatch, capsys,
+                     "tagavlm train --config eval_configs/train_stage2_r2r.yaml --data-dir data/world")
+    assert code == 2 and "model.init_from: folder not found: runs/train_stage1_r2r_aug/final" in err, err
+    code, err = _cli(cwd, monkeypatch, capsys,
+                     "tagavlm train --config eval_configs/train_stage2_r2r.yaml --data-dir data/world "
+                     "--set model.init_from=checkpoints/tiny --set data.train=[data/sap/world_train]")
+    assert code == 2 and f"data.image_store.path: not found: data/views {RELATIVE.format(cwd=cwd)}" in err, err
+
+
+def test_a_failed_training_start_leaves_no_lock(readme_run, monkeypatch, capsys):
+    cwd, _ = readme_run
+    code, err = _cli(cwd, monkeypatch, capsys,
+                     "tagavlm train --config eval_configs/train_stage2_r2r.yaml --data-dir data/world "
+                     "--set model.init_from=checkpoints/tiny --set data.train=[data/sap/world_train] "
+                     "--set data.image_store.path=data/world/images --set data.image_store.ext=png "
+                     "--set data.image_store.skybox_root=null --set distributed.strategy=fsdp "
+                     "--set checkpoint.output_dir=runs/failed_start/train")
+    assert code == 2 and "validation.every_steps" in err, err  # refused in setup, after the folder was locked
+    assert not (cwd / "runs" / "failed_start").exists()
+
+
+def test_a_missing_released_checkpoint_hints_at_convert_from_any_folder(readme_run, monkeypatch, capsys):
+    """The DUET case: a shipped config passed by absolute path from another folder (``map_nav_src/``):
+    its relative paths resolve against that folder, and the error says so."""
+    cwd, _ = readme_run
+    elsewhere = cwd / "map_nav_src"
+    elsewhere.mkdir(exist_ok=True)
+    config = REPO_ROOT / "eval_configs" / "r2r_val_unseen_tagavlm_0.5b.yaml"
+    code, err = _cli(elsewhere, monkeypatch, capsys, f"tagavlm eval --config {config} --data-dir ../data/world")
+    assert code == 2
+    assert err == ("tagavlm eval: error: checkpoint: folder not found: checkpoints/tagavlm-0.5b "
+                   f"{RELATIVE.format(cwd=elsewhere)}; a released checkpoint loads as it is or converted: "
+                   "`tagavlm convert SRC checkpoints/tagavlm-0.5b`"), err
+    assert list(elsewhere.iterdir()) == []  # the refused run left no output folder
+
+
+def test_convert_of_a_missing_folder_fails_before_the_heavy_imports(tmp_path):
+    line = next(cmd for cmd in scan_readme(README.read_text(encoding="utf-8")).commands
+                if cmd.argv[0] == "convert" and PLACEHOLDER_PREFIX in cmd.text)
+    script = ("import sys; from harness_adapters.cli import main; code = main(sys.argv[1:]); "
+              "print(code, 'torch' in sys.modules)")
+    proc = subprocess.run([sys.executable, "-c", script, *line.argv], cwd=tmp_path, env=activated_env(),
+                          capture_output=True, text=True, timeout=120)
+    src = line.argv[1]
+    assert proc.stdout.split() == ["2", "False"], proc.stdout + proc.stderr
+    assert proc.stderr.strip() == f"tagavlm convert: error: SRC: folder not found: {src}"
+    assert not (tmp_path / line.argv[2]).exists()

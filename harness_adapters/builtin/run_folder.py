@@ -88,11 +88,12 @@ def _check_contents(folder: Path, kind: str, markers: Iterable[str], what: str) 
 class RunFolder:
     """An output folder held with an exclusive lock; release with :meth:`close` (or use ``with``)."""
 
-    def __init__(self, path: Path, kind: str, fd: int | None, created: bool) -> None:
+    def __init__(self, path: Path, kind: str, fd: int | None, created: bool, created_parents: int = 0) -> None:
         self.path = path
         self.kind = kind
         self._fd = fd
         self._created = created
+        self._created_parents = created_parents  # parent folders this run created (``runs/`` of ``runs/x``)
 
     @property
     def locked(self) -> bool:
@@ -110,6 +111,8 @@ class RunFolder:
             try:
                 lock_path.unlink()
                 self.path.rmdir()
+                for parent in self.path.parents[:self._created_parents]:
+                    parent.rmdir()
             except OSError:
                 pass  # something else was written there: keep it
 
@@ -172,6 +175,9 @@ def open_run_folder(path: Path | str | None, kind: str, markers: Iterable[str] =
     if folder.exists() and not folder.is_dir():
         raise RunFolderError(f"{what}: {folder} exists and is not a folder")
     created = not folder.exists()
+    created_parents = 0
+    while created and not folder.parents[created_parents].exists():
+        created_parents += 1
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -195,4 +201,4 @@ def open_run_folder(path: Path | str | None, kind: str, markers: Iterable[str] =
         raise RunFolderError(f"{what}: cannot lock {lock_path}: {exc.strerror or exc}") from None
     os.ftruncate(fd, 0)
     os.pwrite(fd, (json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "kind": kind}) + "\n").encode(), 0)
-    return RunFolder(folder, kind, fd, created)
+    return RunFolder(folder, kind, fd, created, created_parents)
