@@ -435,9 +435,23 @@ def runnable_steps(text: str) -> list[Step]:
         except (ConfigError, FileNotFoundError, ValueError):
             continue  # test_every_readme_command_parses... reports it
         if all(_shipped(path) or _covered(path, local) for path in inputs):
-            steps.append(Step(no, line, cmd, [_norm(p) for p in written_paths(cmd, args)]))
+            steps.append(Step(no, line, cmd, _run_writes(cmd, args)))
             local.update(steps[-1].writes)
     return steps
+
+
+def _run_writes(cmd: Command, args: argparse.Namespace) -> list[str]:
+    """What the command writes when it runs: its ``--output`` (or convert's destination), else the last
+    ``--set`` of an output key, else its config's own output folder."""
+    out = [cmd.argv[i + 1] for i, arg in enumerate(cmd.argv[:-1]) if arg in OUTPUT_FLAGS]
+    if args.command == "convert":
+        out.append(str(args.dst))
+    overridden = _set_values(_overrides(args), OUTPUT_OVERRIDES)
+    if not out and overridden:
+        out.append(overridden[-1])
+    elif not out:
+        out = [p for p in written_paths(cmd, args) if p not in out]
+    return [_norm(p) for p in out]
 
 
 def activated_env() -> dict[str, str]:

@@ -147,8 +147,6 @@ def run_train_command(args: argparse.Namespace) -> int:
 
     try:
         config = load_config(TrainConfig, args.config, args.overrides)
-        recipe_module.check_train_inputs(config)  # a missing input is named before any folder is made
-        validate = make_validation_callback(config, args.data_dir)
     except (ConfigError, ValueError, FileNotFoundError) as exc:
         print(f"tagavlm train: error: {exc}", file=sys.stderr)
         return 2
@@ -157,18 +155,25 @@ def run_train_command(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"tagavlm train: {exc}", file=sys.stderr)
         return 2
-    recipe = recipe_module.SapRecipe(config, validate=validate)
-    finished = False
-    try:
-        recipe.setup()
-        recipe.train()
-        finished = True
-    except ConfigError as exc:
-        print(f"tagavlm train: error: {exc}", file=sys.stderr)
-        return 2
+    finished, recipe = False, None
+    try:  # a start that fails leaves no lock file in a folder it created (nor the folder, when still empty)
+        try:
+            recipe_module.check_train_inputs(config)  # the field of a missing input, before any data is read
+            validate = make_validation_callback(config, args.data_dir)
+        except (ConfigError, ValueError, FileNotFoundError) as exc:
+            print(f"tagavlm train: error: {exc}", file=sys.stderr)
+            return 2
+        recipe = recipe_module.SapRecipe(config, validate=validate)
+        try:
+            recipe.setup()
+            recipe.train()
+            finished = True
+        except ConfigError as exc:
+            print(f"tagavlm train: error: {exc}", file=sys.stderr)
+            return 2
     finally:
-        recipe.cleanup()
-        # a run that fails leaves no lock file in a folder it created (nor the folder, when still empty)
+        if recipe is not None:
+            recipe.cleanup()
         folder.close(keep=finished)
     if is_main_process():
         print(f"wrote {Path(config.checkpoint.output_dir) / recipe_module.FINAL_DIRNAME}", flush=True)
