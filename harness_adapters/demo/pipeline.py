@@ -292,7 +292,7 @@ def _fresh(folder: Path) -> Path:
 # --------------------------------------------------------------------------- phases
 def ensure_world_cached(cfg: DemoConfig, cache: Path, log: Log | None = None) -> Any:
     """The world of ``cfg.world`` under ``cache/world/{fingerprint}`` (generated when missing);
-    ``log`` gets a ``world: house k/n ... ETA`` line every ``DEFAULT_EVERY_S`` seconds while it renders."""
+    ``log`` gets a ``world: house k/n ... ETA`` line every 15 s while it renders (and after the last house)."""
     from harness_adapters.synthetic.world import ensure_world
     from tagavlm_plugin.progress import ProgressLines
 

@@ -182,8 +182,9 @@ INIT_FROM_HINT = ("a checkpoint folder in our format: `tagavlm convert SRC DST` 
 
 def check_train_inputs(cfg: TrainConfig) -> None:
     """Refuse, naming the config field, an input the run would read that does not exist: the base
-    checkpoint, the tokenizer, the SAP samples, the image store's files. Called before anything is
-    built or written (the CLI calls it before creating ``checkpoint.output_dir``)."""
+    checkpoint, the tokenizer, the SAP samples, the image store's files. ``setup()`` calls it first; the
+    CLI calls it right after locking ``checkpoint.output_dir``, before any data is read, and releases
+    the folder (removing it if it made it) when it fails."""
     m = cfg.model
     if m.init_from is not None:
         if not Path(m.init_from).is_dir():
