@@ -589,3 +589,17 @@ def test_convert_of_a_missing_folder_fails_before_the_heavy_imports(tmp_path):
     assert proc.stdout.split() == ["2", "False"], proc.stdout + proc.stderr
     assert proc.stderr.strip() == f"tagavlm convert: error: SRC: folder not found: {src}"
     assert not (tmp_path / line.argv[2]).exists()
+
+
+def test_a_run_without_data_says_how_many_tests_it_skipped_for_it(tmp_path):
+    """The README's promise about ``make test`` on a clone without R2R data: the count and how to set it,
+    just above pytest's own closing line (which CI reads, so it stays last)."""
+    env = {**activated_env(), "TAGAVLM_DATA_DIR": str(tmp_path / "no-data")}
+    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                           "tests/adapters/test_builtin_connectivity.py::test_real_data_counts"],
+                          cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=300)
+    lines = proc.stdout.strip().splitlines()
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert re.fullmatch(r"1 skipped in [\d.]+s( \(.*\))?", lines[-1]), lines[-3:]
+    assert lines[-2] == ("1 test skipped: no R2R data (set TAGAVLM_DATA_DIR=/path/to/data, a folder with r2r/ and "
+                         "connectivity/)"), lines[-3:]
