@@ -503,13 +503,15 @@ def test_the_data_free_blocks_are_the_toy_path():
 
 
 def test_readme_data_free_blocks_run_as_written(readme_run):
-    """The toy path end to end; ``train`` and ``decisions`` with stdout to a file print progress lines,
-    and ``train`` says where the model went."""
+    """The toy path end to end; the world generator, ``train`` and ``decisions`` with stdout to a file print
+    progress lines, and ``train`` says where the model went."""
     cwd, outputs = readme_run
     steps = {step.line_no: step for step in runnable_steps(README.read_text(encoding="utf-8"))}
     for no, out in outputs.items():
         cmd = steps[no].command
         if cmd is None:
+            if "harness_adapters.synthetic" in steps[no].text:
+                assert re.search(r"^world: house (\d+)/\1 \|", out, re.M), out
             continue
         if cmd.argv[0] == "train":
             args = parse(cmd.argv)

@@ -34,6 +34,7 @@ from PIL import Image
 
 from tagavlm_plugin.constants import NUM_VIEWS
 from tagavlm_plugin.image_stores import SKYBOX_SUBDIR, SKYBOX_SUFFIX, ImageStoreConfig
+from tagavlm_plugin.progress import ProgressLines
 
 from .instructions import path_instructions
 from .layout import CAMERA_HEIGHT_M, House, generate_house
@@ -423,5 +424,6 @@ def main(argv: Iterable[str] | None = None) -> None:
     args = parser.parse_args(list(argv) if argv is not None else None)
     unseen = max(1, args.houses // 3)
     cfg = WorldConfig(seed=args.seed, seen_houses=max(1, args.houses - unseen), unseen_houses=unseen)
-    info = generate_world(args.out_dir, cfg, workers=args.workers)
+    lines = ProgressLines("world", cfg.seen_houses + cfg.unseen_houses, unit="house")  # stdout not a terminal
+    info = generate_world(args.out_dir, cfg, workers=args.workers, progress=lambda done, _: lines.update(done))
     print(f"wrote {info.num_viewpoints} viewpoints, paths {info.num_paths} to {info.root}")
