@@ -88,11 +88,12 @@ def _check_contents(folder: Path, kind: str, markers: Iterable[str], what: str) 
 class RunFolder:
     """An output folder held with an exclusive lock; release with :meth:`close` (or use ``with``)."""
 
-    def __init__(self, path: Path, kind: str, fd: int | None, created: bool) -> None:
+    def __init__(self, path: Path, kind: str, fd: int | None, created: bool, created_parents: int = 0) -> None:
         self.path = path
         self.kind = kind
         self._fd = fd
         self._created = created
+        self._created_parents = created_parents  # parent folders this run created (``runs/`` of ``runs/x``)
 
     @property
     def locked(self) -> bool:
@@ -110,6 +111,8 @@ class RunFolder:
             try:
                 lock_path.unlink()
                 self.path.rmdir()
+                for parent in self.path.parents[:self._created_parents]:
+                    parent.rmdir()
             except OSError:
                 pass  # something else was written there: keep it
 
@@ -172,6 +175,9 @@ def open_run_folder(path: Path | str | None, kind: str, markers: Iterable[str] =
     if folder.exists() and not folder.is_dir():
         raise RunFolderError(f"{what}: {folder} exists and is not a folder")
     created = not folder.exists()
+    created_parents = 0
+    while created and not folder.parents[created_parents].exists():
+        created_parents += 1
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -180,7 +186,7 @@ def open_run_folder(path: Path | str | None, kind: str, markers: Iterable[str] =
         _check_contents(folder, kind, markers, what)
     if not os.access(folder, os.W_OK | os.X_OK):
         raise RunFolderError(f"{what}: cannot write into {folder}: permission denied")
-    return RunFolder(folder, kind, lock_file(folder / LOCK_FILENAME, kind, what, folder), created)
+    return RunFolder(folder, kind, lock_file(folder / LOCK_FILENAME, kind, what, folder), created, created_parents)
 
 
 def lock_file(lock_path: Path, kind: str, what: str = "output", target: Path | None = None) -> int:
