@@ -11,7 +11,7 @@ where ``n(p)`` is the node column of token ``p`` (``-1`` for text) and ``star_pr
 ``Linear`` is applied to the whole ``D_hat``, zeros included, as the authors do), so it cannot change
 the softmax: only ``-w_h * D_hat`` is computed, and ``b`` is kept for checkpoint compatibility.
 
-Two attention functions are registered with transformers (``register_star_attention``) and chosen
+Three attention functions are registered with transformers (``register_star_attention``) and chosen
 with ``attn_implementation=``:
 
 * ``"star_sdpa"`` (fast, exact): the bias ``-w_h * D[n(p), n(q)]`` is the dot product of a query-side
@@ -19,11 +19,14 @@ with ``attn_implementation=``:
   dimensions to q and k lets one fused SDPA call compute ``QK^T + bias`` without ever building a
   per-head L x L tensor; V is zero-padded to the same width so the fused kernels still dispatch
   (with a V narrower than q/k, PyTorch falls back to the O(L^2)-memory math kernel).
+* ``"star_flex"`` (exact, no extra width): FlexAttention with the bias as a ``score_mod`` gathering from
+  a per-head node-pair table, the causal/padding mask as a ``BlockMask`` (``star_flex.py``); falls back
+  to ``star_sdpa`` where FlexAttention cannot run (logged once).
 * ``"star_eager"`` (reference): materialises the (B, H, L, L) bias and does the attention by hand.
 
 The extra forward kwargs ``node_index`` (B, L_node) and ``node_distances`` (B, K, K) flow from the
 top-level model ``forward(**kwargs)`` down to these functions. Without them, or with all STAR
-weights zero and no gradient wanted, both functions are exactly transformers' ``sdpa``.
+weights zero and no gradient wanted, every function is exactly transformers' ``sdpa``.
 
 **The authors' decode-time bias** (``star_prompt_length``, off unless passed). Their attention keeps
 the prompt's (L, L) bias and, while decoding, adds its row 0 to each new query: row 0 is a text
@@ -49,6 +52,8 @@ STAR_ATTR = "star_proj"
 """Attribute of each decoder layer's ``self_attn`` module that holds its ``StarProjection``."""
 STAR_SDPA = "star_sdpa"
 """``attn_implementation`` name of the fast, exact path (bias folded into extra q/k dimensions)."""
+STAR_FLEX = "star_flex"
+"""``attn_implementation`` name of the FlexAttention path (bias as a compiled ``score_mod``; ``star_flex.py``)."""
 STAR_EAGER = "star_eager"
 """``attn_implementation`` name of the reference path (materialised (B, H, L, L) bias)."""
 TEXT_NODE = -1
@@ -518,13 +523,61 @@ def star_eager_attention_forward(
     return output.transpose(1, 2).contiguous(), None  # (B, L_q, H, D)
 
 
-def register_star_attention() -> None:
-    """Register ``"star_sdpa"`` and ``"star_eager"`` with transformers (idempotent).
+def star_flex_attention_forward(
+    module: nn.Module,
+    query: torch.Tensor,
+    key: torch.Tensor,
+    value: torch.Tensor,
+    attention_mask: torch.Tensor | None,
+    dropout: float = 0.0,
+    scaling: float | None = None,
+    is_causal: bool | None = None,
+    node_index: torch.Tensor | None = None,
+    node_distances: torch.Tensor | None = None,
+    star_prompt_length: int | None = None,
+    **kwargs,
+) -> tuple[torch.Tensor, None]:
+    """STAR attention on FlexAttention: the bias as a compiled ``score_mod``, the mask as a ``BlockMask``.
 
-    Both also get an ``AttentionMaskInterface`` entry (transformers' boolean ``sdpa_mask``): for an
-    unknown name transformers builds no mask at all, which silently drops padding.
+    Same arguments and result as :func:`star_sdpa_attention_forward`, which it hands the call to where
+    FlexAttention cannot run it (see :mod:`tagavlm_plugin.star_flex`: no compiler, a gradient on CPU,
+    dropout, a float or non-causal mask), and transformers' ``sdpa`` where the bias is zero (text-only
+    prompts, decoding steps without the authors' bias).
+    """
+    from . import star_flex
+
+    _check_unsupported(kwargs)
+    kept_key, kept_value, causal = _resolve_causal(module, query, key, value, attention_mask, is_causal)
+    rows = _star_rows(module, query, kept_key, node_index, node_distances)
+    fallback = star_flex.fallback_reason(module, query, kept_key, attention_mask, causal, dropout, rows,
+                                         star_prompt_length)
+    if fallback is not None:
+        star_flex.log_fallback(fallback)
+        return star_sdpa_attention_forward(
+            module, query, key, value, attention_mask, dropout=dropout, scaling=scaling, is_causal=is_causal,
+            node_index=node_index, node_distances=node_distances, star_prompt_length=star_prompt_length, **kwargs
+        )
+    scale = scaling if scaling is not None else 1.0 / math.sqrt(query.shape[-1])
+    output = star_flex.attention(module, query, kept_key, kept_value, attention_mask, scale, rows, node_index,
+                                 star_prompt_length)
+    if output is None:  # FlexAttention failed to compile here: logged once, star_sdpa from now on
+        return star_sdpa_attention_forward(
+            module, query, key, value, attention_mask, dropout=dropout, scaling=scaling, is_causal=is_causal,
+            node_index=node_index, node_distances=node_distances, star_prompt_length=star_prompt_length, **kwargs
+        )
+    return output.transpose(1, 2).contiguous(), None  # (B, L_q, H, D)
+
+
+def register_star_attention() -> None:
+    """Register ``"star_sdpa"``, ``"star_flex"`` and ``"star_eager"`` with transformers (idempotent).
+
+    Each also gets an ``AttentionMaskInterface`` entry (transformers' boolean ``sdpa_mask``): for an
+    unknown name transformers builds no mask at all, which silently drops padding. ``star_flex`` turns
+    that mask into a ``BlockMask`` itself, once per forward (shared by all layers), so its fall-backs to
+    SDPA get the mask they expect.
     """
     AttentionInterface.register(STAR_SDPA, star_sdpa_attention_forward)
+    AttentionInterface.register(STAR_FLEX, star_flex_attention_forward)
     AttentionInterface.register(STAR_EAGER, star_eager_attention_forward)
-    AttentionMaskInterface.register(STAR_SDPA, sdpa_mask)
-    AttentionMaskInterface.register(STAR_EAGER, sdpa_mask)
+    for name in (STAR_SDPA, STAR_FLEX, STAR_EAGER):
+        AttentionMaskInterface.register(name, sdpa_mask)
