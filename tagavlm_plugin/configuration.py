@@ -24,8 +24,9 @@ POOL_MODES = ("bilinear", "average", "max")
 """2-D pooling of the projected patch grid, as LLaVA-NeXT ``get_2dPool``."""
 STAR_INITS = ("zero", "normal")
 """STAR weight initialisations: ``zero`` (model == base VLM) or ``normal`` (authors' N(0, std))."""
-STAR_ATTN_IMPLEMENTATIONS = ("star_sdpa", "star_eager")
-"""Registered STAR-Att kernels: fast exact SDPA path and the materialised-bias reference."""
+STAR_ATTN_IMPLEMENTATIONS = ("star_sdpa", "star_flex", "star_eager")
+"""Registered STAR-Att kernels: the folded-bias SDPA path, the FlexAttention path (``star_flex.py``; falls
+back to ``star_sdpa`` where FlexAttention cannot run) and the materialised-bias reference."""
 PLAIN_ATTN_IMPLEMENTATION = "sdpa"
 """Attention used when STAR is disabled (the no-STAR ablation)."""
 
@@ -53,7 +54,8 @@ class TagaVLMConfig(PreTrainedConfig):
     star_enabled (`bool`, defaults to True): False = the no-STAR ablation (plain SDPA, no parameters).
     star_init (`str`, defaults to `"zero"`): STAR weight init, ``zero`` or ``normal``.
     star_std (`float`, defaults to 0.02): std of the ``normal`` init.
-    star_attn_implementation (`str`, defaults to `"star_sdpa"`): ``star_sdpa`` (fast) or ``star_eager``.
+    star_attn_implementation (`str`, defaults to `"star_sdpa"`): ``star_sdpa`` (fast), ``star_flex``
+        (FlexAttention) or ``star_eager`` (reference).
     vision_trainable (`bool`, defaults to False): train the SigLIP tower (frozen in the paper).
     """
 

@@ -76,6 +76,8 @@ _compiled: Callable[..., torch.Tensor] | None = None
 _device_state: dict[str, str] = {}
 """Device type -> "ok" after a first successful call, or why FlexAttention cannot run there."""
 _logged: set[str] = set()
+kernel_calls = 0
+"""FlexAttention calls made so far (the tests check the kernel really ran, not a fall-back)."""
 compile_seconds: dict[str, float] = {}
 """Device type -> seconds the first (compiling) call took; read by the benchmarks."""
 
@@ -323,6 +325,8 @@ def attention(
     _mark_static(table, query_codes, key_codes, *plan.mask_buffers)
     device_type = query.device.type
     enable_gqa = query.shape[1] != key.shape[1]
+    global kernel_calls
+    kernel_calls += 1
     if _device_state.get(device_type) == "ok":
         return _compiled_flex()(query, key, value, score_mod=score_mod, block_mask=plan.block_mask, scale=scale,
                                 enable_gqa=enable_gqa)
