@@ -4,12 +4,12 @@ On a fresh GPU machine (CUDA torch already installed), from the repository root,
 sections' timeouts sum to 8.1 minutes, writing the small world takes seconds; the outer ``timeout``
 stops it at 9 minutes whatever happens, leaving room for a rerun)::
 
-    pip install -q -e . && timeout 540 python benchmarks/gpu_check.py --out gpu_check.json
+    pip install -q -e . && timeout 540 python benchmarks/gpu_check.py      # writes runs/gpu_check.json
 
 (offline, with the dependencies present: ``pip install -q --no-deps --no-build-isolation -e .``)
 
     python benchmarks/gpu_check.py --cpu-smoke     # tiny shapes on CPU, every code path, seconds (CI)
-    python benchmarks/gpu_check.py --sections train fsdp --out gpu_check_train.json   # rerun some sections
+    python benchmarks/gpu_check.py --sections train fsdp --out runs/gpu_check_train.json   # rerun some
 
 Nothing is downloaded: the model is TagaVLM-0.5B's real architecture (SigLIP so400m-patch14-384 with
 its last layer dropped, the 2-layer projector, Qwen2-0.5B: 24 layers, 14 heads of 64, 2 KV heads,
@@ -24,7 +24,9 @@ every section, and a section that times out keeps the records it finished:
   Qwen2-0.5B (14 heads, head_dim 64, 2 KV heads) and Qwen2-7B (28 heads, head_dim 128, 4 KV
   heads), K = 8, 20, 43 nodes (82 tokens each, fewer where they would not fit 80 % of L), L = 1,024,
   2,048, 4,096, fp32 / bf16 / fp16, forward (no grad) and forward+backward: ``plain`` =
-  transformers' ``sdpa`` without bias, ``star_sdpa`` (bias folded into extra q/k dims),
+  transformers' ``sdpa`` without bias, ``star_sdpa`` (bias folded into extra q/k dims), ``star_flex``
+  (FlexAttention, the bias as a compiled ``score_mod``; its first call per dtype compiles, in the
+  warm-up; ``backend`` says ``flex`` where its kernel ran and names the SDPA kernel of a fall-back),
   ``star_eager`` (materialised bias). Max abs error of the output (and of the q/k/v gradients) vs
   the fp32 reference of the same inputs (``star_eager`` for the STAR methods, ``sdpa`` for plain),
   median time of CUDA-event-timed runs, ``torch.cuda.max_memory_allocated`` above the inputs, and
@@ -50,11 +52,12 @@ every section, and a section that times out keeps the records it finished:
 
 ``--cpu-smoke`` (alias ``--quick``) runs every section at tiny sizes on CPU (the FSDP section runs
 the recipe's DDP engine under torchrun, since accelerate cannot run FSDP without accelerator
-devices). Prints one table, writes the JSON (``--out``), exits 1 when a section failed. Targets the
-table is read against (issue 19): ``star_sdpa`` <= 1.3x plain time at L = 4,096 in bf16 on a fused
-kernel (never math); full val_unseen (about 16,400 decisions) with the 0.5B model <= 5 minutes at
-batch 8, i.e. >= 55 decisions/s; the renderer (issue 17) 10x MatterSim's 0.15 s per viewpoint on a
-GPU, i.e. <= 15 ms per viewpoint.
+devices). Prints one table, writes the JSON (``--out``, default ``runs/gpu_check.json``), exits 1
+when a section failed. Targets the table is read against (issues 19 and 26): ``star_sdpa`` and
+``star_flex`` <= 1.3x plain time at L = 4,096 in bf16 on a fused kernel (never math, never a
+fall-back); full val_unseen (about 16,400 decisions) with the 0.5B model <= 5 minutes at batch 8,
+i.e. >= 55 decisions/s; the renderer (issue 17) 10x MatterSim's 0.15 s per viewpoint on a GPU, i.e.
+<= 15 ms per viewpoint.
 """
 from __future__ import annotations
 
@@ -80,10 +83,12 @@ import torch  # noqa: E402
 from torch import nn  # noqa: E402
 from transformers.integrations.sdpa_attention import sdpa_attention_forward  # noqa: E402
 
+from tagavlm_plugin import star_flex  # noqa: E402
 from tagavlm_plugin.star_attention import (  # noqa: E402
     TEXT_NODE,
     StarProjection,
     star_eager_attention_forward,
+    star_flex_attention_forward,
     star_sdpa_attention_forward,
 )
 
@@ -105,7 +110,11 @@ MAX_DISTANCE_M = 30.0
 """Node distances are drawn uniformly in [0, MAX_DISTANCE_M] metres (an R2R house's scale)."""
 STAR_WEIGHT_STD = 0.5
 """STAR weights ~ N(0, 0.5): biases of several logits, a hard case for low-precision rounding."""
-METHODS = ("plain", "star_sdpa", "star_eager")
+METHODS = ("plain", "star_sdpa", "star_flex", "star_eager")
+STAR_TARGET_METHODS = ("star_sdpa", "star_flex")
+"""The fast STAR kernels the <= 1.3x-plain verdict is read for."""
+DEFAULT_OUT = Path("runs") / "gpu_check.json"
+"""Under ``runs/`` (git-ignored), relative to where it is started: never a stray file in the repository root."""
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
 MIB = 2**20
 REASON_CHARS = 300
@@ -307,7 +316,8 @@ class _AttentionCase:
         layer = layer if layer is not None else self.layer
         if method == "plain":
             return sdpa_attention_forward(layer, q, k, v, None, scaling=self.scaling)[0]
-        forward = star_sdpa_attention_forward if method == "star_sdpa" else star_eager_attention_forward
+        forward = {"star_sdpa": star_sdpa_attention_forward, "star_flex": star_flex_attention_forward,
+                   "star_eager": star_eager_attention_forward}[method]
         return forward(layer, q, k, v, None, scaling=self.scaling, **self.star)[0]
 
     def run(self, method: str, backward: bool) -> Callable[[], Any]:
@@ -385,7 +395,11 @@ def section_attention(scale: Scale, recorder: _Recorder, assets: dict) -> None:
                             reference = references["plain" if method == "plain" else "star_eager"]
                             run = case.run(method, backward)
                             try:
-                                backend = _sdpa_backend_of(run)  # doubles as the warm-up
+                                flex_calls = star_flex.kernel_calls
+                                backend = _sdpa_backend_of(run)  # doubles as the warm-up (and star_flex's compile)
+                                if method == "star_flex":
+                                    backend = "flex" if star_flex.kernel_calls > flex_calls else \
+                                        f"fall-back to star_sdpa: {backend}"
                                 base_bytes = _reset_peak(device)
                                 result = run()
                                 peak = _peak_mib(device, base_bytes)
@@ -810,17 +824,17 @@ def verdicts(report: dict) -> list[str]:
              if r["method"] == "plain" and r["length"] == longest and r["dtype"] == "bf16"}
     out = []
     for r in attention:
-        if r["method"] != "star_sdpa" or r["length"] != longest or r["dtype"] != "bf16":
+        if r["method"] not in STAR_TARGET_METHODS or r["length"] != longest or r["dtype"] != "bf16":
             continue
         base = plain.get((r["layout"], r["nodes"], r["pass"]))
         if not (r.get("ms") and base):
-            out.append(f"star_sdpa {r['layout']} K={r['nodes']} L={longest} bf16 {r['pass']}: not measured "
+            out.append(f"{r['method']} {r['layout']} K={r['nodes']} L={longest} bf16 {r['pass']}: not measured "
                        f"({r.get('error', '')})")
             continue
         ratio = r["ms"] / base
-        fused = r["backend"] not in ("math", "no sdpa")
+        fused = r["backend"] not in ("math", "no sdpa") and "fall-back" not in r["backend"]
         met = "met" if ratio <= TARGET_STAR_VS_PLAIN and fused else "MISSED"
-        out.append(f"star_sdpa {r['layout']} K={r['nodes']} L={longest} bf16 {r['pass']}: {ratio:.2f}x plain "
+        out.append(f"{r['method']} {r['layout']} K={r['nodes']} L={longest} bf16 {r['pass']}: {ratio:.2f}x plain "
                    f"on {r['backend']} (target <= {TARGET_STAR_VS_PLAIN}x on a fused kernel: {met})")
     agent = sections.get("agent", {}).get("records", [])
     if agent:
@@ -865,7 +879,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--cpu-smoke", "--quick", dest="cpu_smoke", action="store_true",
                         help="tiny shapes on CPU: every code path in seconds (CI)")
-    parser.add_argument("--out", type=Path, default=Path("gpu_check.json"), help="JSON report (rewritten per section)")
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT,
+                        help=f"JSON report, rewritten per section (default {DEFAULT_OUT})")
     parser.add_argument("--sections", nargs="+", choices=SECTIONS, default=list(SECTIONS))
     parser.add_argument("--section", choices=SECTIONS, help=argparse.SUPPRESS)  # worker process
     parser.add_argument("--assets", help=argparse.SUPPRESS)
@@ -879,6 +894,7 @@ def main(argv: list[str] | None = None) -> int:
               "run with --cpu-smoke for the CPU code-path check", file=sys.stderr)
         return 2
     report: dict[str, Any] = {"machine": _machine(scale), "sections": {}}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="gpu_check_") as tmp:
         folder = Path(tmp)
         started = time.perf_counter()

@@ -559,7 +559,7 @@ def star_flex_attention_forward(
         )
     scale = scaling if scaling is not None else 1.0 / math.sqrt(query.shape[-1])
     output = star_flex.attention(module, query, kept_key, kept_value, attention_mask, scale, rows, node_index,
-                                 star_prompt_length)
+                                 node_distances, star_prompt_length)
     if output is None:  # FlexAttention failed to compile here: logged once, star_sdpa from now on
         return star_sdpa_attention_forward(
             module, query, key, value, attention_mask, dropout=dropout, scaling=scaling, is_causal=is_causal,

@@ -1,14 +1,18 @@
 """The FlexAttention machinery behind ``attn_implementation="star_flex"`` (``star_attention.py``).
 
 STAR's bias ``-w_h * D[n(p), n(q)]`` is a function of the two tokens' node columns only, so it is a
-FlexAttention ``score_mod`` gathering from a small per-layer table::
+FlexAttention ``score_mod``. With token codes ``0`` = text, ``1..K`` = node column + 1, the plan of a
+forward (shared by all layers) holds ``key_rows[b, i, kv] = D[b, i-1, n(kv)]`` for a visual key (0 for a
+text key, and 0 on the diagonal, so same-node pairs get 0) and every layer adds its own weights::
 
-    score_mod(score, b, h, q, kv) = score + table[b, h, q_code[b, q], k_code[b, kv]]
+    score_mod(score, b, h, q, kv) = score + (-w_h) * key_rows[b, q_code[b, q], kv]
 
-with token codes ``0`` = text, ``1..K`` = node column + 1, ``K+1`` = a generated query (position >= the
-authors' ``star_prompt_length`` P) or a text key at or after P. ``table[b, h, i, j] = -w_h * D[b, i-1, j-1]``
-for two different nodes, ``b_h`` (the authors' decode-time bias) for a generated query on a prompt key,
-0 elsewhere: no extra q/k width (``star_sdpa``'s cost) and no L x L tensor (``star_eager``'s).
+The CPU kernel turns every load indexed by ``kv`` into an 8-lane gather; this form has one per score
+(a per-head ``(K+1)^2`` table indexed by both codes has two: measured 2.7x vs 2.35x plain at L = 4,096).
+Where a call holds queries at or after the authors' ``star_prompt_length`` P (their decode-time bias
+``b_h`` on prompt keys), the table form is used: code ``K+1`` = a generated query or a text key at or
+after P, ``table[b, h, i, j] = -w_h * D[b, i-1, j-1]`` for two nodes, ``b_h`` for a generated query on
+a prompt key. Neither adds q/k width (``star_sdpa``'s cost) or an L x L tensor (``star_eager``'s).
 
 The causal + padding mask becomes a ``BlockMask`` built from its block structure directly (a few
 (B, L / 128) tensors, never an L x L one), once per forward and shared by every layer; blocks every
@@ -21,10 +25,11 @@ does not recompile. (Captured tensors whose size follows L trip a code-generatio
 template in torch 2.13 under dynamic shapes; fixed capacities avoid it and keep the guards stable.)
 
 Where FlexAttention cannot run, :func:`fallback_reason` names why and ``star_sdpa`` computes the same
-numbers: no C++ compiler on a CPU machine or a failed first compile (logged once, then ``star_sdpa`` for
-the rest of the process), a gradient wanted on CPU (FlexAttention has no CPU backward: CPU training
-runs ``star_sdpa``), dropout, a float or non-causal mask; and quietly where the STAR bias is zero (text-
-only prompts, decoding steps: plain SDPA is the cheapest exact kernel there).
+numbers: no C++ compiler on a CPU machine or a failed first compile (logged once, then ``star_sdpa``
+for that device and dtype for the rest of the process), a gradient wanted on CPU (FlexAttention has
+no CPU backward: CPU training runs ``star_sdpa``), dropout, a float or non-causal mask; and quietly
+where the STAR bias is zero (text-only prompts, decoding steps: plain SDPA is the cheapest exact
+kernel there).
 """
 from __future__ import annotations
 
@@ -42,10 +47,10 @@ logger = logging.getLogger(__name__)
 
 BLOCK_SIZE = 128
 """FlexAttention's sparse block (query and key side)."""
-MIN_BATCH_CAPACITY = 8
-MIN_LENGTH_CAPACITY = 8192
-"""Initial capacities of the captured code / validity buffers (doubled when a call needs more, which
-recompiles once): 8 rows of 8,192 tokens cover the agent's batches and R2R's longest prompts."""
+MIN_BATCH_CAPACITY = 1
+MIN_LENGTH_CAPACITY = 4096
+"""Initial capacities of the captured buffers (doubled when a call needs more, which compiles one more
+graph): small, so the (batch, K + 2, length) key rows stay ~1 MiB at batch 1."""
 MIN_NODE_CAPACITY = 48
 """Initial node-code capacity of the bias table: K + 2 codes, R2R's maximum is K = 43."""
 QUIET_REASONS = frozenset({"zero bias", "single query", "prompt length inside the node index"})
@@ -73,13 +78,13 @@ class _Capacity:
 
 _capacity = _Capacity()
 _compiled: Callable[..., torch.Tensor] | None = None
-_device_state: dict[str, str] = {}
-"""Device type -> "ok" after a first successful call, or why FlexAttention cannot run there."""
+_compile_state: dict[tuple[str, torch.dtype], str] = {}
+"""(device type, dtype) -> "ok" after a first successful call, or why FlexAttention failed to compile."""
 _logged: set[str] = set()
 kernel_calls = 0
 """FlexAttention calls made so far (the tests check the kernel really ran, not a fall-back)."""
-compile_seconds: dict[str, float] = {}
-"""Device type -> seconds the first (compiling) call took; read by the benchmarks."""
+compile_seconds: dict[tuple[str, torch.dtype], float] = {}
+"""(device type, dtype) -> seconds the first (compiling) call took; read by the benchmarks."""
 
 
 def log_fallback(reason: str) -> None:
@@ -92,8 +97,6 @@ def log_fallback(reason: str) -> None:
 
 def unavailable_reason(device: torch.device) -> str | None:
     """Why FlexAttention cannot run on ``device`` at all in this process, or None."""
-    if device.type in _device_state and _device_state[device.type] != "ok":
-        return _device_state[device.type]
     if device.type not in ("cpu", "cuda"):
         return f"FlexAttention is not supported on device type {device.type!r}"
     try:
@@ -132,8 +135,8 @@ def fallback_reason(
         tensor.requires_grad for tensor in (query, key, weight))
     if wants_gradient and query.device.type == "cpu":
         return "a gradient on CPU: FlexAttention has no CPU backward"
-    unavailable = unavailable_reason(query.device)
-    if unavailable is not None:
+    unavailable = unavailable_reason(query.device) or _compile_state.get((query.device.type, query.dtype), "ok")
+    if unavailable != "ok":
         return unavailable
     if attention_mask is not None:
         if attention_mask.dtype != torch.bool:
@@ -156,9 +159,13 @@ class _Plan:
     node_index: Any
     attention_mask: Any
     shape: tuple
+    distances: Any
     query_codes: torch.Tensor
     """(capacity batch, capacity length) int32."""
     key_codes: torch.Tensor
+    key_rows: torch.Tensor | None
+    """(capacity batch, capacity codes, capacity length) float32 ``D[n(q), n(kv)]`` per query code, or None
+    where the call has generated queries (then the per-layer table)."""
     block_mask: Any
     """A ``BlockMask``, or None when the mask is not causal-and-padding (then ``star_sdpa``)."""
     mask_buffers: tuple
@@ -229,8 +236,9 @@ def _block_mask(valid: torch.Tensor, query_length: int, key_length: int, valid_b
                                     mask_mod=mask_mod, seq_lengths=(query_length, key_length))
 
 
-def _get_plan(rows: Any, node_index: torch.Tensor | None, attention_mask: torch.Tensor | None,
-              query: torch.Tensor, key: torch.Tensor, prompt_length: int | None) -> _Plan:
+def _get_plan(rows: Any, node_index: torch.Tensor | None, node_distances: torch.Tensor | None,
+              attention_mask: torch.Tensor | None, query: torch.Tensor, key: torch.Tensor,
+              prompt_length: int | None) -> _Plan:
     """The plan of this forward: built by the first layer, found by identity by the others."""
     global _plan
     batch, _, query_length, _ = query.shape
@@ -239,7 +247,7 @@ def _get_plan(rows: Any, node_index: torch.Tensor | None, attention_mask: torch.
     shape = (batch, query_length, key_length, num_nodes, prompt_length, query.device)
     plan = _plan
     if (plan is not None and plan.shape == shape and node_index is not None and plan.node_index() is node_index
-            and plan.attention_mask() is attention_mask):
+            and plan.attention_mask() is attention_mask and plan.distances() is node_distances):
         return plan
     device = query.device
     generated = num_nodes + 1
@@ -248,12 +256,20 @@ def _get_plan(rows: Any, node_index: torch.Tensor | None, attention_mask: torch.
     key_codes = torch.zeros(_capacity.batch, _capacity.length, dtype=torch.int32, device=device)
     query_codes[:batch, :query_length] = (rows.query_nodes + 1).to(torch.int32)
     key_codes[:batch, :key_length] = (rows.key_nodes + 1).to(torch.int32)
-    if prompt_length is not None:
+    key_rows = None
+    if prompt_length is not None and key_length - 1 >= prompt_length:  # some query is generated (the last is)
         query_positions = torch.arange(key_length - query_length, key_length, device=device)
         key_positions = torch.arange(key_length, device=device)
         query_codes[:batch, :query_length].masked_fill_(query_positions >= prompt_length, generated)
         key_codes[:batch, :key_length].masked_fill_((key_positions >= prompt_length) & (rows.key_nodes < 0),
                                                      generated)
+    else:
+        key_rows = torch.zeros(_capacity.batch, _capacity.nodes, _capacity.length, dtype=torch.float32,
+                               device=device)
+        visual = rows.key_nodes >= 0  # (B, L_kv)
+        gather = rows.key_nodes.clamp(min=0)[:, None, :].expand(batch, num_nodes, key_length)  # (B, K, L_kv)
+        row_values = rows.distances.gather(2, gather) * visual[:, None, :]  # (B, K, L_kv): D[i, n(kv)]
+        key_rows[:batch, 1 : num_nodes + 1, :key_length] = row_values
     valid = _key_validity(attention_mask, batch, query_length, key_length, device)
     block_mask, mask_buffers = None, ()
     if valid is not None:
@@ -262,8 +278,8 @@ def _get_plan(rows: Any, node_index: torch.Tensor | None, attention_mask: torch.
         offset_buffer = torch.tensor([key_length - query_length], dtype=torch.int64, device=device)
         block_mask = _block_mask(valid, query_length, key_length, valid_buffer, offset_buffer)
         mask_buffers = (valid_buffer, offset_buffer)
-    _plan = _Plan(_ref(node_index), _ref(attention_mask), shape, query_codes, key_codes, block_mask, mask_buffers,
-                  generated)
+    _plan = _Plan(_ref(node_index), _ref(attention_mask), shape, _ref(node_distances), query_codes, key_codes,
+                  key_rows, block_mask, mask_buffers, generated)
     return _plan
 
 
@@ -308,26 +324,36 @@ def attention(
     scale: float,
     rows: Any,
     node_index: torch.Tensor | None,
+    node_distances: torch.Tensor | None,
     prompt_length: int | None,
 ) -> torch.Tensor | None:
     """(B, H, L_q, D) STAR attention through FlexAttention, or None where it cannot (logged once):
     the mask is not causal & padding, or the first compile failed on this device."""
-    plan = _get_plan(rows, node_index, attention_mask, query, key, prompt_length)
+    plan = _get_plan(rows, node_index, node_distances, attention_mask, query, key, prompt_length)
     if plan.block_mask is None:
         log_fallback("an attention mask that is not causal & padding")
         return None
-    table = _bias_table(module, rows, plan, prompt_length)
-    query_codes, key_codes = plan.query_codes, plan.key_codes
+    query_codes, key_codes, key_rows = plan.query_codes, plan.key_codes, plan.key_rows
+    if key_rows is not None:
+        negative_weight = rows.negative_weight.float().contiguous()  # (H,)
 
-    def score_mod(score, b, h, q_idx, kv_idx):
-        return score + table[b, h, query_codes[b, q_idx], key_codes[b, kv_idx]]
+        def score_mod(score, b, h, q_idx, kv_idx):
+            return score + negative_weight[h] * key_rows[b, query_codes[b, q_idx], kv_idx]
 
-    _mark_static(table, query_codes, key_codes, *plan.mask_buffers)
-    device_type = query.device.type
+        captured = (negative_weight, query_codes, key_rows)
+    else:
+        table = _bias_table(module, rows, plan, prompt_length)
+
+        def score_mod(score, b, h, q_idx, kv_idx):
+            return score + table[b, h, query_codes[b, q_idx], key_codes[b, kv_idx]]
+
+        captured = (table, query_codes, key_codes)
+    _mark_static(*captured, *plan.mask_buffers)
+    state_key = (query.device.type, query.dtype)
     enable_gqa = query.shape[1] != key.shape[1]
     global kernel_calls
     kernel_calls += 1
-    if _device_state.get(device_type) == "ok":
+    if _compile_state.get(state_key) == "ok":
         return _compiled_flex()(query, key, value, score_mod=score_mod, block_mask=plan.block_mask, scale=scale,
                                 enable_gqa=enable_gqa)
     started = time.perf_counter()
@@ -336,10 +362,11 @@ def attention(
                                   enable_gqa=enable_gqa)
     except Exception as error:  # noqa: BLE001 - any compile failure: fall back for the rest of the process
         first_line = (str(error).strip().splitlines() or [type(error).__name__])[0][:300]
-        _device_state[device_type] = f"FlexAttention failed to compile on {device_type}: {first_line}"
-        log_fallback(_device_state[device_type])
+        _compile_state[state_key] = f"FlexAttention failed on {state_key[0]} in {query.dtype}: {first_line}"
+        log_fallback(_compile_state[state_key])
         return None
-    _device_state[device_type] = "ok"
-    compile_seconds[device_type] = time.perf_counter() - started
-    logger.info("star_flex: first call on %s (compile) took %.1f s", device_type, compile_seconds[device_type])
+    _compile_state[state_key] = "ok"
+    compile_seconds[state_key] = time.perf_counter() - started
+    logger.info("star_flex: first call on %s in %s (compile) took %.1f s", state_key[0], query.dtype,
+                compile_seconds[state_key])
     return output

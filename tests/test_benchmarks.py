@@ -70,14 +70,15 @@ def test_quick_mode_exits_zero(script, tmp_path_factory):
 
 def test_gpu_check_smoke_finishes_every_section_with_records(tmp_path_factory):
     done, folder = _quick_run(REPO_ROOT / "benchmarks" / "gpu_check.py", tmp_path_factory)
-    report = json.loads((folder / "gpu_check.json").read_text())
+    assert not (folder / "gpu_check.json").exists(), "the report goes under runs/, not where it was started"
+    report = json.loads((folder / "runs" / "gpu_check.json").read_text())
     sections = report["sections"]
     assert set(sections) == GPU_CHECK_SECTIONS
     for name, outcome in sections.items():
         assert outcome["status"] == "ok", f"{name}: {outcome.get('error_tail', '')[-2000:]}"
         assert outcome["records"], f"section {name} wrote no record"
     attention = [r for r in sections["attention"]["records"] if r["kind"] == "attention"]
-    methods = ("plain", "star_sdpa", "star_eager")
+    methods = ("plain", "star_sdpa", "star_flex", "star_eager")
     assert {(r["dtype"], r["pass"], r["method"]) for r in attention} == {
         (d, p, m) for d in ("fp32", "bf16", "fp16") for p in ("fwd", "fwd+bwd") for m in methods}
     fp32 = [r for r in attention if r["dtype"] == "fp32"]

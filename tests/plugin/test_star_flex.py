@@ -1,7 +1,7 @@
 """``star_flex`` (FlexAttention) equals the ``star_eager`` reference; its fall-backs; no recompile per length.
 
-Every case uses the tiny model's head layout (4 query heads, 2 KV heads, head dim 16) so the whole file
-shares the compiled kernels: one compile for batch 1, one for batch > 1 (dynamo specialises size 1).
+Every case uses the tiny model's head layout (4 query heads, 2 KV heads, head dim 16) and batch 1 or 2,
+so the file shares a few compiled kernels (dynamo specialises batch 1; each new batch capacity is a graph).
 Skipped, with the reason, where FlexAttention cannot run on this machine (no C++ compiler, old torch).
 """
 from __future__ import annotations
@@ -57,8 +57,8 @@ def _flex_runs_here() -> str | None:
     node_index = torch.tensor([[TEXT_NODE, 0, 0, 1, 1, TEXT_NODE, 2, 2]])
     with torch.no_grad():
         star_flex.attention(_Attention(), query, key[:, :KV_HEADS], value[:, :KV_HEADS], None, HEAD_DIM**-0.5,
-                            _rows(query, key, node_index), node_index, None)
-    state = star_flex._device_state.get("cpu")
+                            _rows(query, key, node_index), node_index, None, None)
+    state = star_flex._compile_state.get(("cpu", torch.float32))
     return None if state == "ok" else state
 
 
@@ -118,7 +118,7 @@ CASES = {
     "one_node": (1, 300, [1], [0], 82),
     "43_nodes": (1, 600, [43], [0], 11),
     "left_padding": (2, 400, [4, 4], [0, 150], 30),
-    "batch_of_three_different_node_counts": (3, 500, [2, 5, 9], [60, 0, 10], 40),
+    "batch_of_two_different_node_counts": (2, 500, [2, 9], [60, 0], 40),
 }
 
 
