@@ -15,7 +15,9 @@ counts), so the rows differ only in how a decision is computed:
 * ``generate``: greedy generation of as many tokens as the longest valid answer has (what a
   trained model emits before ``<|im_end|>``; the random model never emits it), then parsing;
 * ``cache`` on/off: visual tokens of each distinct node image encoded once per episode, or every
-  node image re-encoded at every step.
+  node image re-encoded at every step;
+* ``kernel``: the STAR attention (``star_sdpa``, the default, or ``star_flex``: FlexAttention, compiled
+  on its first call, in the warm-up) for constrained decoding with the cache.
 
 Latency is wall time of ``act()`` per decision (batch 1), including image loading and
 preprocessing; variants are replayed round-robin ``--repeats`` times. The tiny model's language
@@ -49,6 +51,7 @@ from tagavlm_plugin.image_stores import open_image_store  # noqa: E402
 from tagavlm_plugin.modeling import TagaVLMForConditionalGeneration  # noqa: E402
 from tagavlm_plugin.presets import tiny_config  # noqa: E402
 from tagavlm_plugin.prompt import NODE_ANSWER_TEMPLATE, STOP_ANSWER, PromptConfig, default_system_prompt  # noqa: E402
+from tagavlm_plugin.star_attention import STAR_FLEX, STAR_SDPA  # noqa: E402
 from tagavlm_plugin.tokenization import train_tiny_tokenizer  # noqa: E402
 
 TOKENIZER_VOCAB = 300
@@ -88,6 +91,7 @@ class _Recorder(NavAgent):
 class Row:
     decode: str
     cache: bool
+    kernel: str
     latencies_ms: list[float]
     images_per_step: float
     vision_ms: float
@@ -102,6 +106,21 @@ class Row:
     @property
     def median(self) -> float:
         return statistics.median(self.latencies_ms)
+
+
+def set_kernel(model: TagaVLMForConditionalGeneration, kernel: str) -> None:
+    """Switch the STAR attention of a built model: its layers and mask builder read the name at each forward."""
+    model.language_model.config._attn_implementation = kernel
+
+
+def record_longest_prompt(model: TagaVLMForConditionalGeneration, longest: list[int]) -> None:
+    """Keep the longest sequence the language model sees in ``longest[0]`` (prompt forwards are the longest)."""
+    def hook(module, args, kwargs):
+        embeds = kwargs.get("inputs_embeds")
+        if embeds is not None:
+            longest[0] = max(longest[0], embeds.shape[1])
+
+    model.language_model.register_forward_pre_hook(hook, with_kwargs=True)
 
 
 def lower_stop(model: TagaVLMForConditionalGeneration, tokenizer) -> torch.utils.hooks.RemovableHandle:
@@ -164,6 +183,8 @@ def main(argv: list[str] | None = None) -> int:
         vision = {k: v for k, v in (("image_size", args.image_size), ("patch_size", args.patch_size)) if v}
         model_config = tiny_config(star_init="normal", vision=vision)
         model = TagaVLMForConditionalGeneration(model_config).eval()
+        longest_prompt, warm_up_s = [0], {}
+        record_longest_prompt(model, longest_prompt)
 
         def agent(**options) -> TagaVLMAgent:
             cfg = from_dict(TagaVLMAgentConfig, {"device": args.device, "batch_size": 1,
@@ -181,23 +202,30 @@ def main(argv: list[str] | None = None) -> int:
         longest_answer = max(len(tokenizer.encode(NODE_ANSWER_TEMPLATE.format(index=i) + "<|im_end|>",
                                                   add_special_tokens=False)) for i in range(MAX_PROMPT_NODES + 1))
 
-        _replay(agent(), episodes[:1], observations[:1])  # warm-up (allocator, kernels)
-        variants = [(decode, cache) for decode in ("constrained", "generate") for cache in (True, False)]
-        samples: dict[tuple[str, bool], list] = {v: [] for v in variants}
+        variants = [(decode, cache, STAR_SDPA) for decode in ("constrained", "generate") for cache in (True, False)]
+        variants.append(("constrained", True, STAR_FLEX))
+        for kernel in (STAR_SDPA, STAR_FLEX):  # warm-up (allocator, kernels; star_flex compiles here)
+            set_kernel(model, kernel)
+            started = time.perf_counter()
+            _replay(agent(), episodes[:1], observations[:1])
+            warm_up_s[kernel] = time.perf_counter() - started
+        samples: dict[tuple[str, bool, str], list] = {v: [] for v in variants}
         for _ in range(args.repeats):  # round-robin, so drift on a shared machine hits every variant alike
-            for decode, cache in variants:
+            for decode, cache, kernel in variants:
                 options = {"decode": decode, "visual_cache": cache}
                 if decode == "generate":
                     options.update(budget_fallback="authors", max_new_tokens=longest_answer)
+                set_kernel(model, kernel)
                 a = agent(**options)
                 latencies = _replay(a, episodes, observations)
-                samples[(decode, cache)].append((latencies, a.stats))
+                samples[(decode, cache, kernel)].append((latencies, a.stats))
+        set_kernel(model, STAR_SDPA)
         rows = []
-        for (decode, cache), runs in samples.items():
+        for (decode, cache, kernel), runs in samples.items():
             latencies = [ms for lat, _ in runs for ms in lat]
             stats = [st for _, st in runs]
             decisions = sum(st.decisions for st in stats)
-            rows.append(Row(decode, cache, latencies, sum(st.images_encoded for st in stats) / decisions,
+            rows.append(Row(decode, cache, kernel, latencies, sum(st.images_encoded for st in stats) / decisions,
                             1e3 * sum(st.vision_seconds for st in stats) / decisions,
                             1e3 * sum(st.model_seconds for st in stats) / decisions))
 
@@ -206,12 +234,14 @@ def main(argv: list[str] | None = None) -> int:
           f"visual tokens/node), {len(episodes)} episodes x {args.repeats} replays, "
           f"{steps} decisions (batch 1), device {args.device}, {args.threads} thread(s); "
           f"generate: {longest_answer} new tokens; mean candidates/step {statistics.fmean(nodes):.1f}")
-    base = next(r for r in rows if r.decode == "constrained" and r.cache)
-    print(f"{'decode':<12} {'visual cache':<13} {'mean ms/step':>12} {'median':>8} {'vision ms':>10} "
+    print(f"longest prompt {longest_prompt[0]} tokens; warm-up replay of episode 1: "
+          + ", ".join(f"{kernel} {seconds:.1f} s" for kernel, seconds in warm_up_s.items()))
+    base = next(r for r in rows if r.decode == "constrained" and r.cache and r.kernel == STAR_SDPA)
+    print(f"{'decode':<12} {'visual cache':<13} {'kernel':<10} {'mean ms/step':>12} {'median':>8} {'vision ms':>10} "
           f"{'LLM ms':>8} {'images/step':>12} {'vs constrained+cache':>21}")
     for r in rows:
-        print(f"{r.decode:<12} {'on' if r.cache else 'off':<13} {r.mean:>12.1f} {r.median:>8.1f} {r.vision_ms:>10.1f} "
-              f"{r.llm_ms:>8.1f} {r.images_per_step:>12.1f} {r.mean / base.mean:>20.2f}x")
+        print(f"{r.decode:<12} {'on' if r.cache else 'off':<13} {r.kernel:<10} {r.mean:>12.1f} {r.median:>8.1f} "
+              f"{r.vision_ms:>10.1f} {r.llm_ms:>8.1f} {r.images_per_step:>12.1f} {r.mean / base.mean:>20.2f}x")
     return 0
 
 

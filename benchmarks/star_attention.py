@@ -15,7 +15,10 @@ head_dim 64), K = 8 / 20 / 43 nodes of 82 tokens each (fewer where 80 % of L wou
   the per-forward plan (token codes, BlockMask) is built once and shared by the model's layers, so it is
   timed on its own (``plan ms``) and the per-layer call reuses it, as in the model;
 * ``star_sdpa``: ``star_sdpa_attention_forward`` (bias folded into K extra q/k dims);
-* ``star_eager``: ``star_eager_attention_forward`` (the materialised (B, H, L, L) bias).
+* ``star_eager``: ``star_eager_attention_forward`` (the materialised (B, H, L, L) bias);
+* ``flex_no_bias`` (diagnostic): the same compiled FlexAttention kernel and BlockMask without a
+  ``score_mod``: ``flex_no_bias / plain`` is the CPU kernel's own cost, ``(star_flex - flex_no_bias) / plain``
+  the bias gather's.
 
 Time is the median of timed runs (``--repeats``, at least 3) after a warm-up, the methods interleaved run
 by run so that load from other processes on a shared machine hits them alike; the load average is
@@ -68,7 +71,7 @@ VISUAL_FRACTION = 0.8
 MIB = 2**20
 TARGET_FLEX_VS_PLAIN_TIME = 1.15
 TARGET_FLEX_VS_PLAIN_PEAK = 1.2
-METHODS = ("plain", "star_flex", "star_sdpa", "star_eager")
+METHODS = ("plain", "star_flex", "star_sdpa", "star_eager", "flex_no_bias")
 
 
 class _Layer(nn.Module):
@@ -124,7 +127,29 @@ def method_call(name: str, layer: _Layer, inputs: Inputs) -> Callable[[], torch.
                "star_eager": star_eager_attention_forward}
     if name == "plain":
         return lambda: sdpa_attention_forward(layer, q, k, v, None, scaling=scaling)[0]
+    if name == "flex_no_bias":
+        def no_bias() -> torch.Tensor:
+            plan = star_flex._plan  # built by the star_flex call of the same cell
+            kernel = star_flex._compiled_flex()
+            return kernel(q, k, v, block_mask=plan.block_mask, scale=scaling, enable_gqa=q.shape[1] != k.shape[1])
+        return no_bias
     return lambda: forward[name](layer, q, k, v, None, scaling=scaling, **star)[0]
+
+
+def plan_seconds(layer: _Layer, inputs: Inputs, repeats: int) -> float:
+    """Median time to build star_flex's per-forward plan (token codes, key rows, BlockMask), done once per
+    forward and shared by every layer."""
+    from tagavlm_plugin.star_attention import _star_rows
+
+    q, k = inputs.query, inputs.key
+    samples = []
+    for _ in range(max(repeats, 1)):
+        started = time.perf_counter()
+        rows = _star_rows(layer, q, k, inputs.node_index, inputs.node_distances)
+        star_flex._plan = None
+        star_flex._get_plan(rows, inputs.node_index, inputs.node_distances, None, q, k, None)
+        samples.append(time.perf_counter() - started)
+    return statistics.median(samples)
 
 
 def added_peak_bytes(run: Callable[[], object]) -> int:
@@ -162,23 +187,19 @@ def measure_cell(length: int, nodes: int, layout: tuple[int, int, int],
     baseline = inputs.nbytes()
     calls = {name: method_call(name, layer, inputs) for name in METHODS}
     with torch.no_grad():
+        plan_s = plan_seconds(layer, inputs, repeats)
         calls["star_flex"]()  # compiles on the process's first call; builds the plan the timed calls share
-        plan_times = []
-        for _ in range(max(repeats, 1)):
-            star_flex._plan = None
-            started = time.perf_counter()
-            calls["star_flex"]()
-            plan_times.append(time.perf_counter() - started)
+        if star_flex._plan is None or star_flex._plan.block_mask is None:
+            calls.pop("flex_no_bias")  # star_flex fell back to star_sdpa here
         added = {name: added_peak_bytes(call) for name, call in calls.items()}  # doubles as the warm-up
-        times: dict[str, list[float]] = {name: [] for name in METHODS}
+        times: dict[str, list[float]] = {name: [] for name in calls}
         for _ in range(repeats):
             for name, call in calls.items():
                 started = time.perf_counter()
                 call()
                 times[name].append(time.perf_counter() - started)
     medians = {name: statistics.median(samples) for name, samples in times.items()}
-    plan_seconds = statistics.median(plan_times) - medians["star_flex"]
-    return {name: Result(medians[name], baseline + added[name]) for name in METHODS}, max(plan_seconds, 0.0)
+    return {name: Result(medians[name], baseline + added[name]) for name in calls}, plan_s
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -200,7 +221,7 @@ def main(argv: list[str] | None = None) -> None:
         print(f"star_flex cannot run here ({flex_reason}): its column is star_sdpa's fall-back")
     header = ("| K | L | plain ms | star_flex ms | star_sdpa ms | star_eager ms | flex/plain | sdpa/plain | "
               "flex/sdpa | plain MiB | flex MiB | sdpa MiB | eager MiB | flex/plain peak | sdpa/plain peak | "
-              "flex plan ms |")
+              "flex plan ms | flex no bias/plain |")
     print(header)
     print("|" + "---|" * (header.count("|") - 1))
     from torch._dynamo.utils import counters
@@ -210,17 +231,19 @@ def main(argv: list[str] | None = None) -> None:
     started = time.perf_counter()
     for nodes in node_counts:
         for length in lengths:
-            results, plan_seconds = measure_cell(length, nodes, layout, repeats)
+            results, plan_s = measure_cell(length, nodes, layout, repeats)
             if graphs_after_first is None:
                 graphs_after_first = counters["stats"]["unique_graphs"]
-            plain, flex, fast, eager = (results[name] for name in METHODS)
+            plain, flex, fast, eager = (results[name] for name in METHODS[:4])
+            no_bias = results.get("flex_no_bias")
+            no_bias_ratio = "-" if no_bias is None else f"{no_bias.seconds / plain.seconds:.2f}x"
             flex_ratio, sdpa_ratio = flex.seconds / plain.seconds, fast.seconds / plain.seconds
             flex_peak, sdpa_peak = flex.peak_bytes / plain.peak_bytes, fast.peak_bytes / plain.peak_bytes
             print(f"| {nodes} | {length} | {plain.seconds * 1e3:.0f} | {flex.seconds * 1e3:.0f} "
                   f"| {fast.seconds * 1e3:.0f} | {eager.seconds * 1e3:.0f} | {flex_ratio:.2f}x | {sdpa_ratio:.2f}x "
                   f"| {flex.seconds / fast.seconds:.2f}x | {plain.peak_bytes / MIB:.0f} | {flex.peak_bytes / MIB:.0f} "
                   f"| {fast.peak_bytes / MIB:.0f} | {eager.peak_bytes / MIB:.0f} | {flex_peak:.2f}x | {sdpa_peak:.2f}x "
-                  f"| {plan_seconds * 1e3:.1f} |", flush=True)
+                  f"| {plan_s * 1e3:.1f} | {no_bias_ratio} |", flush=True)
             if length == max(lengths):
                 time_met = "met" if flex_ratio <= TARGET_FLEX_VS_PLAIN_TIME else "MISSED"
                 peak_met = "met" if flex_peak <= TARGET_FLEX_VS_PLAIN_PEAK else "MISSED"

@@ -70,6 +70,7 @@ from .prompt import (
     parse_answer_authors,
     valid_answer_index,
 )
+from .star_attention import STAR_CHOICES, resolve_star_attention
 from .topo_map import CandidateObs, TopoMap
 
 DecodeMode = Literal["constrained", "generate"]
@@ -182,6 +183,9 @@ class TagaVLMAgentConfig:
     checkpoint trained with STAR). A checkpoint built without STAR ignores distances anyway."""
     visual_cache: bool = True
     """Encode each distinct node image once per episode; False re-encodes every step (benchmarks)."""
+    attention: str = "auto"
+    """STAR attention kernel: ``auto`` (the fastest exact one measured: ``star_sdpa``, see
+    ``star_attention.resolve_star_attention``), ``star_sdpa``, ``star_flex`` or ``star_eager``."""
 
     def __post_init__(self) -> None:
         if self.compat not in PROFILES:
@@ -214,6 +218,8 @@ class TagaVLMAgentConfig:
         if self.budget_fallback == "best_scored" and self.decode != "constrained":
             raise ConfigError("budget_fallback: 'best_scored' needs stop probabilities, which only "
                               "decode: constrained computes; use budget_fallback: authors with decode: generate")
+        if self.attention not in STAR_CHOICES:
+            raise ConfigError(f"attention: {self.attention!r} is not one of {list(STAR_CHOICES)}")
         if self.dtype not in TORCH_DTYPES:
             raise ConfigError(f"dtype: {self.dtype!r} is not one of {list(TORCH_DTYPES)}")
         try:
@@ -355,7 +361,9 @@ class TagaVLMAgent(NavAgent):
         from .checkpoints import load_tagavlm, load_tokenizer
 
         image_store = open_image_store(config.image_store)  # fail on a bad path before loading weights
-        model, tokenizer = load_tagavlm(config.checkpoint, torch_dtype=TORCH_DTYPES[config.dtype], device=config.device)
+        kernel = resolve_star_attention(config.attention, config.device)
+        model, tokenizer = load_tagavlm(config.checkpoint, torch_dtype=TORCH_DTYPES[config.dtype], device=config.device,
+                                        star_attn_implementation=kernel)
         if config.tokenizer is not None:
             tokenizer = load_tokenizer(config.tokenizer)
         if tokenizer is None:

@@ -568,6 +568,27 @@ def star_flex_attention_forward(
     return output.transpose(1, 2).contiguous(), None  # (B, L_q, H, D)
 
 
+STAR_AUTO = "auto"
+STAR_CHOICES = (STAR_AUTO, STAR_SDPA, STAR_FLEX, STAR_EAGER)
+"""What a user may ask for (``agent_options.attention``): a kernel, or ``auto``."""
+
+
+def resolve_star_attention(choice: str, device: str | torch.device = "cpu", training: bool = False) -> str:
+    """The STAR kernel for ``choice`` on ``device``: itself, or for ``"auto"`` the fastest exact one measured.
+
+    ``auto`` is ``star_sdpa`` everywhere for now (docs/PERFORMANCE.md): on CPU inference it is 1.4-1.8x
+    faster than ``star_flex`` at L = 1,024-4,096 (FlexAttention's CPU kernel alone costs 1.5x plain SDPA
+    there, and it gathers every key's bias through a scalar loop); CPU training needs a backward, which
+    FlexAttention lacks on CPU; on CUDA no measurement exists yet (``benchmarks/gpu_check.py`` times both
+    at the Qwen2 layouts), and ``star_sdpa`` is the path whose fused-kernel dispatch has been checked.
+    ``star_flex`` uses a fraction of the memory (1.0x plain vs 1.9x): ask for it by name where that matters.
+    """
+    if choice not in STAR_CHOICES:
+        raise ValueError(f"STAR attention {choice!r} is not one of {list(STAR_CHOICES)}")
+    del device, training  # the measured rule is the same on every device and pass today
+    return STAR_SDPA if choice == STAR_AUTO else choice
+
+
 def register_star_attention() -> None:
     """Register ``"star_sdpa"``, ``"star_flex"`` and ``"star_eager"`` with transformers (idempotent).
 
