@@ -1,7 +1,7 @@
 """The GPU check: STAR-Att kernels, a full-size TagaVLM-0.5B agent step, training and one FSDP step on CUDA.
 
 On a fresh GPU machine (CUDA torch already installed), from the repository root, one line (the five
-sections' timeouts sum to 8.1 minutes, writing the small world takes seconds; the outer ``timeout``
+sections' timeouts sum to 8.6 minutes, writing the small world takes seconds; the outer ``timeout``
 stops it at 9 minutes whatever happens, leaving room for a rerun)::
 
     pip install -q -e . && timeout 540 python benchmarks/gpu_check.py      # writes runs/gpu_check.json
@@ -25,8 +25,9 @@ every section, and a section that times out keeps the records it finished:
   heads), K = 8, 20, 43 nodes (82 tokens each, fewer where they would not fit 80 % of L), L = 1,024,
   2,048, 4,096, fp32 / bf16 / fp16, forward (no grad) and forward+backward: ``plain`` =
   transformers' ``sdpa`` without bias, ``star_sdpa`` (bias folded into extra q/k dims), ``star_flex``
-  (FlexAttention, the bias as a compiled ``score_mod``; its first call per dtype compiles, in the
-  warm-up; ``backend`` says ``flex`` where its kernel ran and names the SDPA kernel of a fall-back),
+  (FlexAttention, the bias as a compiled ``score_mod``; bf16 and fp16 on CUDA, every dtype in the CPU
+  smoke; its first call per dtype compiles, in the warm-up; ``backend`` says ``flex`` where its
+  kernel ran and names the SDPA kernel of a fall-back),
   ``star_eager`` (materialised bias). Max abs error of the output (and of the q/k/v gradients) vs
   the fp32 reference of the same inputs (``star_eager`` for the STAR methods, ``sdpa`` for plain),
   median time of CUDA-event-timed runs, ``torch.cuda.max_memory_allocated`` above the inputs, and
@@ -175,6 +176,8 @@ class Scale:
     timeouts_s: dict[str, int] = field(default_factory=dict)
     render_size: tuple[int, int] = (640, 480)
     render_pipeline: int = RENDER_PIPELINE_VIEWPOINTS
+    flex_dtypes: tuple[str, ...] = tuple(DTYPES)
+    """dtypes star_flex is measured in (each compiles its own kernels on first use)."""
 
 
 FULL = Scale(
@@ -183,14 +186,15 @@ FULL = Scale(
     timed_runs=10, vision=SIGLIP_SO400M, text=QWEN2_05B, tokenizer_vocab=4096,
     world={"seen_houses": 2, "unseen_houses": 3, "train_paths_per_house": 4, "val_paths_per_house": 2},
     agent_batches=(1, 8), agent_decisions=12, train_steps=20, train_batch=2,
-    timeouts_s={"attention": 130, "agent": 90, "train": 130, "fsdp": 90, "render": 45},
+    timeouts_s={"attention": 160, "agent": 90, "train": 130, "fsdp": 90, "render": 45},
+    flex_dtypes=("bf16", "fp16"),
 )
 SMOKE = Scale(
     name="cpu-smoke", device="cpu", model_label="tiny", mixed_precision="no", agent_dtype="float32",
     layouts=SMOKE_LAYOUTS, nodes=(3,), lengths=(48,), timed_runs=1, vision={}, text={}, tokenizer_vocab=1024,
     world={"seen_houses": 1, "unseen_houses": 1, "train_paths_per_house": 1, "val_paths_per_house": 1},
     agent_batches=(1, 2), agent_decisions=2, train_steps=2, train_batch=1,
-    timeouts_s={"attention": 180, "agent": 180, "train": 180, "fsdp": 180, "render": 180},
+    timeouts_s={"attention": 360, "agent": 180, "train": 180, "fsdp": 180, "render": 180},
     render_size=(160, 120), render_pipeline=3,
 )
 SECTIONS = ("attention", "agent", "train", "fsdp", "render")
@@ -392,6 +396,8 @@ def section_attention(scale: Scale, recorder: _Recorder, assets: dict) -> None:
                     references = {m: case.reference(m) for m in ("plain", "star_eager")}
                     for backward in (False, True):
                         for method in METHODS:
+                            if method == "star_flex" and dtype_name not in scale.flex_dtypes:
+                                continue
                             reference = references["plain" if method == "plain" else "star_eager"]
                             run = case.run(method, backward)
                             try:

@@ -262,3 +262,17 @@ def test_whole_model_logits_equal_across_the_three_implementations(flex):
     assert (logits[STAR_FLEX] - logits[STAR_EAGER])[valid].abs().max() <= 1e-4
     assert (logits[STAR_FLEX] - logits[STAR_SDPA])[valid].abs().max() <= 1e-4
     assert (logits[STAR_SDPA] - logits[STAR_EAGER])[valid].abs().max() <= 1e-4
+
+
+def test_auto_is_the_measured_fastest_exact_kernel_and_agent_options_name_bad_choices():
+    from tagavlm_plugin.agent import TagaVLMAgentConfig
+    from tagavlm_plugin.config_utils import ConfigError
+    from tagavlm_plugin.star_attention import resolve_star_attention
+
+    assert resolve_star_attention("auto", "cpu") == STAR_SDPA == resolve_star_attention("auto", "cuda", training=True)
+    assert resolve_star_attention(STAR_FLEX, "cpu") == STAR_FLEX
+    with pytest.raises(ValueError, match="not one of"):
+        resolve_star_attention("flash", "cpu")
+    assert TagaVLMAgentConfig().attention == "auto"
+    with pytest.raises(ConfigError, match="attention: 'flash'"):
+        TagaVLMAgentConfig(attention="flash")
