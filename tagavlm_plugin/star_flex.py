@@ -18,11 +18,13 @@ The causal + padding mask becomes a ``BlockMask`` built from its block structure
 (B, L / 128) tensors, never an L x L one), once per forward and shared by every layer; blocks every
 query of which sees every key are "full" (no mask evaluation), those no query sees are skipped.
 
-Compilation: ``torch.compile(flex_attention)`` once per process; q/k/v and the BlockMask tensors are
-marked dynamic in batch and length, and every tensor the ``score_mod`` / ``mask_mod`` captures has a
-fixed capacity shape (batch, length and node count rounded up, grown by doubling), so a new prompt length
-does not recompile. (Captured tensors whose size follows L trip a code-generation bug of the CPU flex
-template in torch 2.13 under dynamic shapes; fixed capacities avoid it and keep the guards stable.)
+Compilation: ``torch.compile(flex_attention, dynamic=True)`` once per process, so q/k/v and the
+BlockMask tensors are symbolic in batch and length, while every tensor the ``score_mod`` / ``mask_mod``
+captures has a fixed capacity shape (batch, length and node count rounded up, grown by doubling) and is
+marked static: a new prompt length does not recompile (dynamo still specialises batch 1 and 1- or
+2-block lengths, so batch 1 above 256 tokens is one graph; each capacity growth adds one). Captured
+tensors whose size follows L trip a code-generation bug of the CPU flex template in torch 2.13 under
+dynamic shapes (an undeclared ``cur_kvSplitSize<N>`` in the generated C++); fixed capacities avoid it.
 
 Where FlexAttention cannot run, :func:`fallback_reason` names why and ``star_sdpa`` computes the same
 numbers: no C++ compiler on a CPU machine or a failed first compile (logged once, then ``star_sdpa``
