@@ -6,7 +6,7 @@ every decision, builds the agent's map as ``TagaVLMAgent`` does (``TopoMap.updat
 observation's candidates) and compares ``floyd_distance_matrix`` (DUET's ``FloydGraph``) with
 ``distance_matrix`` (true shortest paths through visited nodes) over the prompt's nodes.
 
-    PYTHONPATH=. python benchmarks/floyd_r2r.py --data-dir ../shared/data --split val_unseen
+    PYTHONPATH=. python benchmarks/floyd_r2r.py --data-dir $DATA --split val_unseen
     PYTHONPATH=. python benchmarks/floyd_r2r.py --quick   # a tiny synthetic world instead of R2R (CI)
 """
 from __future__ import annotations

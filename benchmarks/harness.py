@@ -1,6 +1,6 @@
 """Speed of the built-in harness on real R2R val_unseen (prints numbers, asserts nothing).
 
-    .venv/bin/python benchmarks/harness.py [--data-dir ../shared/data] [--split val_unseen]
+    .venv/bin/python benchmarks/harness.py [--data-dir DATA] [--split val_unseen]
     .venv/bin/python benchmarks/harness.py --quick    # a tiny synthetic world instead of R2R: the code paths (CI)
 
 Reports: (1) a full ``tagavlm eval`` of the ``shortest`` agent, data loading, all-pairs shortest

@@ -1,6 +1,6 @@
 """Sharded ``tagavlm eval`` on CPU: 1 process vs N gloo processes (``torchrun``), side by side.
 
-    .venv/bin/python benchmarks/sharded_eval.py [--data-dir ../shared/data] [--ranks 2] [--repeats 1] [--quick]
+    .venv/bin/python benchmarks/sharded_eval.py [--data-dir DATA] [--ranks 2] [--repeats 1] [--quick]
 
 The random agent on R2R ``val_unseen`` (2,349 instructions; ``--quick``: a small synthetic world
 laid out like R2R, no data needed, seconds) is run

@@ -1,4 +1,4 @@
-# tagavlm eval --config eval_configs/baseline_shortest_val_unseen.yaml --data-dir ../shared/data
+# tagavlm eval --config eval_configs/baseline_shortest_val_unseen.yaml --data-dir $DATA
 # Oracle sanity check of the built-in harness: walks the shortest path to the ground-truth goal
 # (privileged). Expected: SR = OSR = SPL = 100, NE = 0, TL = 9.48 (mean start-goal geodesic).
 agent: shortest

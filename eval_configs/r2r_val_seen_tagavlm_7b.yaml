@@ -1,4 +1,4 @@
-# tagavlm eval --config eval_configs/r2r_val_seen_tagavlm_7b.yaml --data-dir ../shared/data
+# tagavlm eval --config eval_configs/r2r_val_seen_tagavlm_7b.yaml --data-dir $DATA
 # TagaVLM-7B on R2R val_seen (1,021 episodes), the authors' evaluation (compat: authors).
 # The paper reports val_unseen only (see r2r_val_unseen_tagavlm_7b.yaml).
 # Checkpoint: the authors' released TagaVLM-7B (LLaVA-NeXT `llava_qwen` layout; loaded as is, or

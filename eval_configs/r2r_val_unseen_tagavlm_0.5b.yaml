@@ -1,4 +1,4 @@
-# tagavlm eval --config eval_configs/r2r_val_unseen_tagavlm_0.5b.yaml --data-dir ../shared/data
+# tagavlm eval --config eval_configs/r2r_val_unseen_tagavlm_0.5b.yaml --data-dir $DATA
 # TagaVLM-0.5B on R2R val_unseen (2,349 episodes), the authors' evaluation (compat: authors).
 # Paper (val_unseen, 0.5B): NE 5.57, OSR 55.09, SR 45.72, SPL 41.91.
 # Checkpoint: the authors' released TagaVLM-0.5B (LLaVA-NeXT `llava_qwen` layout; loaded as is, or

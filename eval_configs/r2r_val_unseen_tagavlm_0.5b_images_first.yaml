@@ -1,4 +1,4 @@
-# tagavlm eval --config eval_configs/r2r_val_unseen_tagavlm_0.5b_images_first.yaml --data-dir ../shared/data
+# tagavlm eval --config eval_configs/r2r_val_unseen_tagavlm_0.5b_images_first.yaml --data-dir $DATA
 # Ablation (0.5B, R2R val_unseen): all node images before the text instead of interleaved (the paper's 'without INP').
 # Expected trend (paper, cumulative table): +INP takes SR 26.14 -> 38.40.
 # The paper trains one model per ablation; evaluate the checkpoint trained with the same variant:

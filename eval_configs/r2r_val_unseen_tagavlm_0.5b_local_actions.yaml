@@ -1,4 +1,4 @@
-# tagavlm eval --config eval_configs/r2r_val_unseen_tagavlm_0.5b_local_actions.yaml --data-dir ../shared/data
+# tagavlm eval --config eval_configs/r2r_val_unseen_tagavlm_0.5b_local_actions.yaml --data-dir $DATA
 # Ablation (0.5B, R2R val_unseen): local action space: stop or a neighbour of the current node (the paper's 'without GA').
 # Expected trend (paper, cumulative table): +GA takes SR 38.40 -> 42.06.
 # The paper trains one model per ablation; evaluate the checkpoint trained with the same variant:

@@ -1,4 +1,4 @@
-# tagavlm eval --config eval_configs/r2r_val_unseen_tagavlm_0.5b_no_star.yaml --data-dir ../shared/data
+# tagavlm eval --config eval_configs/r2r_val_unseen_tagavlm_0.5b_no_star.yaml --data-dir $DATA
 # Ablation (0.5B, R2R val_unseen): STAR-Att removed (no distance bias).
 # Expected trend: in the paper's cumulative table STAR alone takes SR 17.28 -> 26.14; compare with
 # r2r_val_unseen_tagavlm_0.5b.yaml. The paper trains one model per ablation; evaluate the checkpoint

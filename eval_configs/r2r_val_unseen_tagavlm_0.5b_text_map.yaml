@@ -1,4 +1,4 @@
-# tagavlm eval --config eval_configs/r2r_val_unseen_tagavlm_0.5b_text_map.yaml --data-dir ../shared/data
+# tagavlm eval --config eval_configs/r2r_val_unseen_tagavlm_0.5b_text_map.yaml --data-dir $DATA
 # Ablation (0.5B, R2R val_unseen): a MapGPT-style text map of the connectivity, and no STAR bias (the paper's text-map-instead-of-STAR row).
 # Expected (paper): SR 40.70 with the text map instead of STAR, vs 42.06 with STAR.
 # The paper trains one model per ablation; evaluate the checkpoint trained with the same variant

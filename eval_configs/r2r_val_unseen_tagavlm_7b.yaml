@@ -1,4 +1,4 @@
-# tagavlm eval --config eval_configs/r2r_val_unseen_tagavlm_7b.yaml --data-dir ../shared/data
+# tagavlm eval --config eval_configs/r2r_val_unseen_tagavlm_7b.yaml --data-dir $DATA
 # TagaVLM-7B on R2R val_unseen (2,349 episodes), the authors' evaluation (compat: authors).
 # Paper (val_unseen, 7B): NE 4.97, OSR 60.2, SR 51.09, SPL 47.18.
 # Checkpoint: the authors' released TagaVLM-7B (LLaVA-NeXT `llava_qwen` layout; loaded as is, or

@@ -4,7 +4,7 @@
 # Stage 1 of the paper's SAP training: 12,500 optimizer steps at batch 16 on R2R train plus the
 # HM3D (ScaleVLN) augmentation, from the LLaVA-OneVision base converted to our format
 # (`tagavlm convert llava-onevision-qwen2-0.5b-ov checkpoints/llava-ov-0.5b-tagavlm`; STAR starts at zero).
-# Samples: tagavlm build-sap --data-dir ../shared/data --split train \
+# Samples: tagavlm build-sap --data-dir $DATA --split train \
 #            --aug data/scalevln/R2R_scalevln_hm3d.json --aug-connectivity data/scalevln/connectivity \
 #            --output data/sap/stage1_r2r_aug
 max_steps: 12500

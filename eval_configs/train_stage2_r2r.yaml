@@ -3,7 +3,7 @@
 #
 # Stage 2 of the paper's SAP training: 5,000 optimizer steps at batch 16 on R2R train only,
 # initialised from the result of stage 1 (eval_configs/train_stage1_r2r_aug.yaml).
-# Samples: tagavlm build-sap --data-dir ../shared/data --split train --output data/sap/r2r_train
+# Samples: tagavlm build-sap --data-dir $DATA --split train --output data/sap/r2r_train
 #          (84,280 samples from 14,039 instructions)
 max_steps: 5000
 seed: 0

@@ -1,7 +1,7 @@
 """``tagavlm eval``: run an agent on an R2R split in the built-in harness, resumably.
 
     tagavlm eval --config eval_configs/baseline_shortest_val_unseen.yaml
-    tagavlm eval --agent random --split val_unseen --data-dir ../shared/data --output runs/random
+    tagavlm eval --agent random --split val_unseen --data-dir $DATA --output runs/random
 
 The output folder holds ``run.json`` (the resolved config), ``results.jsonl`` (one line per
 finished episode, appended and flushed as it finishes: ``instr_id``, ``trajectory``, the

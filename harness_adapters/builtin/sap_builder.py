@@ -18,7 +18,7 @@ appended in one write and flushed. A rerun into the same folder checks the confi
 hashes, drops a partially written instruction, and continues; the finished folder is
 byte-identical to an uninterrupted build (no timestamps in the manifest).
 
-    tagavlm build-sap --data-dir ../shared/data --split train --output data/sap/r2r_train
+    tagavlm build-sap --data-dir $DATA --split train --output data/sap/r2r_train
 """
 from __future__ import annotations
 
@@ -130,7 +130,7 @@ def _connectivity_hash(data_dir: Path, scans: Sequence[str]) -> str:
 
 # --------------------------------------------------------------------------- sources
 def r2r_split_source(data_dir: str | os.PathLike, split: str) -> SapSource:
-    """The R2R split ``split`` of a data dir laid out like ``../shared/data``."""
+    """The R2R split ``split`` of a data dir (a folder with ``r2r/`` and ``connectivity/``)."""
     return SapSource(name=f"r2r_{split}", annotations=split_file(data_dir, split), data_dir=Path(data_dir))
 
 

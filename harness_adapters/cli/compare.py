@@ -2,7 +2,7 @@
 
     tagavlm compare runs/random runs/shortest DUET/preds/detail_val_unseen.json MapGPT/preds \\
         --name random --name shortest --name duet --name mapgpt --reference random \\
-        --data-dir ../shared/data --output runs/compare
+        --data-dir $DATA --output runs/compare
 
 Prints one table per split (TL, NE, OSR, SR, SPL, nDTW, SDTW, CLS, episodes) and, against the
 reference, the SR / SPL differences with paired bootstrap 95% intervals over paths and McNemar's

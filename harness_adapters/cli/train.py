@@ -1,7 +1,7 @@
 """The ``tagavlm build-sap`` and ``tagavlm train`` subcommands (registered by ``harness_adapters.cli``).
 
-    tagavlm build-sap --data-dir ../shared/data --split train --output data/sap/r2r_train
-    tagavlm build-sap --data-dir ../shared/data --split train \\
+    tagavlm build-sap --data-dir $DATA --split train --output data/sap/r2r_train
+    tagavlm build-sap --data-dir $DATA --split train \\
         --aug data/hm3d/R2R_scalevln_aug.json --aug-connectivity data/hm3d/connectivity --output data/sap/stage1
     tagavlm train --config eval_configs/train_stage2_r2r.yaml [--set optim.lr=2e-5 ...]
     accelerate launch --config_file eval_configs/accelerate_fsdp.yaml -m harness_adapters.cli train --config ...
