@@ -6,7 +6,7 @@ Inside MapGPT's ``vln/main_gpt.py`` one line changes (README "Inside DUET, insid
     from harness_adapters.mapgpt import TagaVLMMapGPTAgent as GPTNavAgent   # was: from vln.gpt_agent import ...
 
 and MapGPT's usual run takes our options on its command line (``--tagavlm_config``,
-``--tagavlm_set``, ``--tagavlm_agent``; read as in :mod:`harness_adapters.duet`).
+``--tagavlm_set``, ``--tagavlm_agent``; read as in :mod:`harness_adapters.harness_agent`).
 
 MapGPT's ``main_gpt.valid`` calls ``agent.test(args=args)`` and then only ``agent.get_results()``:
 its own ``default_gpu = None`` switches off the rest, so the metrics and files of a MapGPT run all
@@ -38,7 +38,8 @@ import json
 import os
 from typing import Any
 
-from harness_adapters.duet import HarnessNavAgent, _EpisodeState
+from harness_adapters.harness_agent import HarnessNavAgent
+from harness_adapters.loop import EpisodeRecord
 from harness_adapters.registry import AdapterInfo
 from tagavlm_plugin.agent_api import Action
 from tagavlm_plugin.constants import VIEWS_PER_ROW
@@ -78,6 +79,8 @@ class TagaVLMMapGPTAgent(HarnessNavAgent):
 
     MapGPT runs at batch size 1; this adapter also handles larger batches (each element moved in turn).
     """
+
+    _fresh_obs: list[dict] | None = None
 
     def test(self, iters: int | None = None, args: Any = None, **kwargs: Any) -> None:
         """MapGPT's ``BaseAgent.test``: run the split, evaluate and print each case, save the cases
@@ -150,15 +153,19 @@ class TagaVLMMapGPTAgent(HarnessNavAgent):
         self.test()
         return self.env.eval_metrics(self.get_results(), getattr(self.args, "dataset", None) or DEFAULT_DATASET)
 
-    def _execute(self, obs: list[dict], movers: list[tuple[int, Action]],
-                 states: list[_EpisodeState]) -> list[dict]:
-        for i, action in movers:
-            st = states[i]
-            for hop in action.path:
-                self._step_to(i, obs[i], hop)
-                obs = self.env._get_obs()
-            st.trajectory["path"].append(list(action.path))
-        return obs
+    def move(self, i: int, ob: dict, action: Action, record: EpisodeRecord) -> None:
+        """Rotate and step hop by hop, reading the observation afresh after each hop."""
+        for hop in action.path:
+            self._step_to(i, ob, hop)
+            self._fresh_obs = self.env._get_obs()
+            ob = self._fresh_obs[i]
+
+    def observe(self, active: list[int]) -> list[dict]:
+        """The observations read after the last hop (MapGPT reads them once per hop, not again)."""
+        obs, self._fresh_obs = self._fresh_obs, None
+        if obs is None:
+            obs = self.env._get_obs()
+        return [obs[k] for k in active]
 
     def _step_to(self, i: int, ob: dict, target: str) -> None:
         """Rotate sim ``i`` to the view listing ``target`` and step there."""

@@ -52,7 +52,7 @@ import torch
 from transformers import DynamicCache
 
 from .agent_api import Action, Episode, NavAgent
-from .config_utils import ConfigError, load_config, read_yaml
+from .config_utils import AGENT_OPTIONS_SECTION, ConfigError, from_dict, read_agent_options
 from .constants import MAX_DECISIONS
 from .image_stores import ImageStore, ImageStoreConfig, node_image, open_image_store
 from .processing import TagaVLMProcessor
@@ -78,8 +78,7 @@ DType = Literal["float32", "bfloat16", "float16"]
 TORCH_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 STOP_KEY = "stop"
 """Key of the stop action in :attr:`Action.scores` (moves are keyed by viewpoint id)."""
-EVAL_CONFIG_AGENT_SECTION = "agent_options"
-"""Section of an eval config (``eval_configs/*.yaml``) that holds the agent's options."""
+EVAL_CONFIG_AGENT_SECTION = AGENT_OPTIONS_SECTION
 Compat = Literal["ours", "authors"]
 PromptText = Literal["ours", "authors"]
 Vocabulary = Literal["checkpoint", "tokenizer"]
@@ -243,13 +242,7 @@ class TagaVLMAgentConfig:
 def load_agent_config(path: str | Path, overrides: Sequence[str] = ()) -> TagaVLMAgentConfig:
     """A :class:`TagaVLMAgentConfig` from a YAML file: an eval config (its ``agent_options``
     section) or a bare agent-options mapping; ``key=value`` overrides apply to those options."""
-    data = read_yaml(path)
-    if EVAL_CONFIG_AGENT_SECTION in data:
-        section = data[EVAL_CONFIG_AGENT_SECTION]
-        if not isinstance(section, dict):
-            raise ConfigError(f"{path}: {EVAL_CONFIG_AGENT_SECTION} must be a mapping")
-        data = section
-    return load_config(TagaVLMAgentConfig, None, list(overrides), base=data)
+    return from_dict(TagaVLMAgentConfig, read_agent_options(path, list(overrides)))
 
 
 @dataclass

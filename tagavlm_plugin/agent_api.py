@@ -1,10 +1,17 @@
 """The agent contract every harness drives: ``reset`` an episode, then ``act`` on observations.
 
-Observations are DUET-shaped dicts (``../shared/docs/DESIGN.md`` §3): ``instr_id``, ``scan``,
-``viewpoint``, ``viewIndex``, ``position``, ``heading``, ``elevation``, ``candidate`` (list of
-dicts with ``viewpointId, pointId, idx, heading, elevation, scanId, position``),
-``navigableLocations``, ``instruction``, and the privileged ``gt_path`` / ``distance``, which only
-agents with ``requires_privileged = True`` may read (harnesses strip them for the others).
+An agent with ``typed_observations = True`` (TagaVLM and the baselines) receives
+:class:`Observation` objects: the viewpoint it stands on, its position, heading, elevation and view,
+and the :class:`CandidateView` of every navigable neighbour (the view in which it is seen, its
+angles and distance). The adapters build them from their harness's own objects
+(``harness_adapters.observations``), so the plugin holds no harness's key names. Privileged fields
+(``ground_truth_path``, ``goal_distance``) are filled only for agents with
+``requires_privileged = True``. An agent without the flag receives the harness's native
+observation instead (privileged keys removed), for agents written against a harness's dicts.
+
+Calling an agent directly with a harness's native observation works once an adapter has registered
+a converter (:func:`register_observation_converter`; importing ``harness_adapters`` registers the
+one for DUET-shaped dicts): :func:`as_observation` turns it into an :class:`Observation`.
 
 An :class:`Action` is either stop or a move along ``path``: the viewpoints the harness walks
 through, each hop a graph edge from the previous position, ending at the chosen node. A global
@@ -18,10 +25,11 @@ from __future__ import annotations
 
 import abc
 from dataclasses import dataclass, field
-from typing import ClassVar, Sequence
+from typing import Any, Callable, ClassVar, Sequence
 
 PRIVILEGED_KEYS = ("gt_path", "distance", "path_id")
-"""Observation keys an evaluation-mode agent must never read (``path_id`` leaks episode identity)."""
+"""Keys of a harness's native observation that an evaluation-mode agent must never read (``path_id``
+leaks episode identity); the harness loop removes them. :class:`Observation` holds none of them."""
 
 
 @dataclass(frozen=True)
@@ -33,6 +41,78 @@ class Episode:
     start_viewpoint: str
     heading: float
     instruction: str
+
+
+@dataclass(frozen=True)
+class CandidateView:
+    """A navigable neighbour as seen from the current viewpoint."""
+
+    viewpoint: str
+    position: Sequence[float]
+    """(x, y, z) in metres, as the harness gives it."""
+    view_index: int
+    """The discrete view (0..35) in which the neighbour is seen."""
+    heading: float | None = None
+    """Heading of the neighbour relative to the agent's current heading, radians."""
+    elevation: float | None = None
+    """Elevation of the neighbour relative to the agent's current elevation, radians."""
+    distance: float | None = None
+    """Metres from the current viewpoint, when the harness says."""
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What an agent sees at one decision. Fields a harness does not provide are ``None``."""
+
+    viewpoint: str
+    position: Sequence[float] | None = None
+    """(x, y, z) of ``viewpoint`` in metres."""
+    candidates: tuple[CandidateView, ...] | None = None
+    """Every navigable neighbour, in the harness's order."""
+    instr_id: str | None = None
+    scan: str | None = None
+    heading: float | None = None
+    """Absolute camera heading, radians."""
+    elevation: float | None = None
+    """Absolute camera elevation, radians."""
+    view_index: int | None = None
+    """The discrete view the camera looks along."""
+    instruction: str | None = None
+    ground_truth_path: tuple[str, ...] | None = None
+    """Privileged: the episode's ground-truth path (only for ``requires_privileged`` agents)."""
+    goal_distance: float | None = None
+    """Privileged: geodesic metres to the goal."""
+
+    def candidate_viewpoints(self) -> list[str]:
+        """The neighbours' viewpoint ids in order (empty when the harness gives none)."""
+        return [c.viewpoint for c in self.candidates or ()]
+
+
+ObservationConverter = Callable[[Any, bool], "Observation | None"]
+"""``converter(native_observation, privileged) -> Observation``, or ``None`` for a shape it does not know."""
+_CONVERTERS: list[ObservationConverter] = []
+
+
+def register_observation_converter(converter: ObservationConverter) -> None:
+    """Let :func:`as_observation` read one harness's native observations (adapters call this)."""
+    if converter not in _CONVERTERS:
+        _CONVERTERS.append(converter)
+
+
+def as_observation(observation: Any, privileged: bool = False) -> Observation:
+    """``observation`` as an :class:`Observation`; a native one through the registered converters.
+
+    With ``privileged=False`` the privileged fields are never read from a native observation.
+    """
+    if isinstance(observation, Observation):
+        return observation
+    for converter in _CONVERTERS:
+        converted = converter(observation, privileged)
+        if converted is not None:
+            return converted
+    raise TypeError(f"cannot read an observation of type {type(observation).__name__}: pass an "
+                    f"agent_api.Observation, or import the adapter that registers a converter for it "
+                    f"(harness_adapters does for DUET-shaped dicts)")
 
 
 @dataclass
@@ -73,17 +153,19 @@ class NavAgent(abc.ABC):
 
     name: ClassVar[str] = "agent"
     requires_privileged: ClassVar[bool] = False
+    typed_observations: ClassVar[bool] = False
+    """True: ``act_batch`` receives :class:`Observation` objects; False: the harness's native ones."""
 
     @abc.abstractmethod
     def reset_batch(self, episodes: Sequence[Episode]) -> None:
         """Start new episodes; forget everything about earlier ones."""
 
     @abc.abstractmethod
-    def act_batch(self, observations: Sequence[dict], indices: Sequence[int] | None = None) -> list[Action]:
+    def act_batch(self, observations: Sequence[Any], indices: Sequence[int] | None = None) -> list[Action]:
         """One decision for each observation (``indices`` maps them onto the reset episodes)."""
 
     def reset(self, episode: Episode) -> None:
         self.reset_batch([episode])
 
-    def act(self, observation: dict) -> Action:
+    def act(self, observation: Any) -> Action:
         return self.act_batch([observation])[0]

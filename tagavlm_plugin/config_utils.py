@@ -200,6 +200,22 @@ def read_yaml(path: str | os.PathLike) -> dict:
     return data
 
 
+AGENT_OPTIONS_SECTION = "agent_options"
+"""Section of an eval config (``eval_configs/*.yaml``) that holds the agent's options."""
+
+
+def read_agent_options(path: str | os.PathLike | None, overrides: list[str] | None = None) -> dict:
+    """The agent options of a YAML file, then ``key=value`` overrides: an eval config's
+    :data:`AGENT_OPTIONS_SECTION`, or the whole file when it is a bare options mapping; ``{}`` and
+    the overrides alone when ``path`` is ``None``."""
+    data = read_yaml(path) if path else {}
+    if AGENT_OPTIONS_SECTION in data:
+        data = data[AGENT_OPTIONS_SECTION]
+        if not isinstance(data, dict):
+            raise ConfigError(f"{path}: {AGENT_OPTIONS_SECTION} must be a mapping")
+    return apply_overrides(dict(data), list(overrides or []))
+
+
 def load_config(cls: type[T], path: str | os.PathLike | None = None, overrides: list[str] | None = None,
                 base: dict | None = None) -> T:
     """Load ``cls`` from an optional YAML file, then ``base`` values, then ``key=value`` overrides."""

@@ -64,7 +64,8 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
-from .constants import HORIZON_ROW, NUM_VIEWS, VIEW_STEP_RAD, VIEWS_PER_ROW
+from .constants import NUM_VIEWS
+from .geometry import view_angles
 
 NUM_FACES = 6
 """Faces of a cube map."""
@@ -114,12 +115,8 @@ class Camera:
             raise ValueError(f"camera vfov must be in (0, pi) radians, got {self.vfov}")
 
 
-def discrete_view_angles(view_index: int) -> tuple[float, float]:
-    """``(heading, elevation)`` of discrete view ``view_index`` = ``12·row + step`` (radians)."""
-    if not 0 <= int(view_index) < NUM_VIEWS:
-        raise ValueError(f"view_index must be in [0, {NUM_VIEWS}), got {view_index}")
-    row, step = divmod(int(view_index), VIEWS_PER_ROW)
-    return step * VIEW_STEP_RAD, (row - HORIZON_ROW) * VIEW_STEP_RAD
+discrete_view_angles = view_angles
+"""``(heading, elevation)`` of discrete view ``view_index`` (:func:`tagavlm_plugin.geometry.view_angles`)."""
 
 
 def pose_rotation(pose: Sequence[float] | np.ndarray) -> np.ndarray:

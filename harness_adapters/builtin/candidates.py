@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tagavlm_plugin.constants import HORIZON_ROW, NUM_VIEWS, VIEW_STEP_RAD, VIEWS_PER_ROW
+from tagavlm_plugin.geometry import view_elevation, view_heading
 
 from .connectivity import ScanGraph
 
@@ -36,16 +37,6 @@ TWO_PI = 2.0 * math.pi
 
 CANDIDATE_KEYS = ("viewpointId", "pointId", "idx", "heading", "elevation", "scanId", "position")
 """Keys of a candidate dict (DUET's minus ``feature``, MapGPT's minus ``image``)."""
-
-
-def view_heading(view_index: int) -> float:
-    """Camera heading of discrete view ``view_index`` (``col * 30 deg``)."""
-    return (view_index % VIEWS_PER_ROW) * VIEW_STEP_RAD
-
-
-def view_elevation(view_index: int) -> float:
-    """Camera elevation of discrete view ``view_index`` (row 0 = -30 deg, 1 = 0, 2 = +30 deg)."""
-    return (view_index // VIEWS_PER_ROW - HORIZON_ROW) * VIEW_STEP_RAD
 
 
 @dataclass(frozen=True)

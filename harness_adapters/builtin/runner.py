@@ -1,21 +1,22 @@
 """Drive any :class:`~tagavlm_plugin.agent_api.NavAgent` on an :class:`R2RBatchEnv`.
 
-Per batch: ``env.reset(batch)``, ``agent.reset_batch(episodes)``, then up to ``max_decisions``
-rounds of ``agent.act_batch(observations, indices)`` over the episodes that have not stopped
-(``indices`` given whenever the batch is partial). A move's ``path`` is walked hop by hop; each hop
-must be a graph edge from where the agent stands, and after it the agent faces the view in which
-the hop's target was seen (DUET's teleport). The episode ends at a stop or after the last decision
-(forced stop, as DUET's budget). Agents with ``requires_privileged = False`` never see
-``gt_path`` / ``distance`` / ``path_id``.
+The episode loop is :func:`harness_adapters.loop.run_batch`; :class:`BuiltinHarness` is this
+env's part of it: ``env.reset(batch)`` starts a batch, a move's ``path`` is teleported hop by hop,
+facing after each hop the view in which its target was seen (DUET's teleport), and each hop's
+``[viewpoint, heading, elevation]`` goes into the episode's submission. Results come back as
+:class:`EpisodeResult` (``results.jsonl``'s lines).
 """
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 
-from tagavlm_plugin.agent_api import PRIVILEGED_KEYS, Action, NavAgent
+from tagavlm_plugin.agent_api import Action, NavAgent
 from tagavlm_plugin.constants import MAX_DECISIONS
 
+from .. import loop
+from ..loop import ActionError, EpisodeRecord, Harness
+from ..observations import visible_observation
 from .candidates import view_elevation, view_heading, view_toward
 from .env import R2RBatchEnv
 from .episodes import to_agent_episode
@@ -42,71 +43,43 @@ class EpisodeResult:
                 "submission": self.submission, "decisions": self.decisions, "forced_stop": self.forced_stop}
 
 
-def strip_privileged(observation: dict) -> dict:
-    """A copy of a DUET observation without the keys an evaluation-mode agent must not read."""
-    return {k: v for k, v in observation.items() if k not in PRIVILEGED_KEYS}
+class BuiltinHarness(Harness):
+    """The built-in env behind the loop: moves teleport hop by hop, facing the view in which the
+    hop's target was seen (DUET's teleport), and each hop's pose goes into the submission."""
 
+    def __init__(self, env: R2RBatchEnv, items: Sequence[dict]) -> None:
+        self.env = env
+        self.items = list(items)
+        self.submissions: list[list[list]] = []
 
-class ActionError(ValueError):
-    """An agent returned an action the harness cannot execute; the message names the episode."""
+    def start(self) -> tuple[list, list[dict]]:
+        observations = self.env.reset(self.items)
+        self.submissions = []
+        for i, item in enumerate(self.items):
+            state = self.env.env.sims[i].getState()[0]
+            self.submissions.append([[item["path"][0], state.heading, state.elevation]])
+        return [to_agent_episode(item) for item in self.items], observations
 
+    def observe(self, active: Sequence[int]) -> list[dict]:
+        return [self.env.observation(i) for i in active]
 
-def _execute(env: R2RBatchEnv, i: int, action: Action, result: EpisodeResult) -> None:
-    sim = env.env.sims[i]
-    graph = env.connectivity.graph(sim.scan)
-    walked: list[str] = []
-    for hop in action.path:
-        here = sim.viewpoint
-        if not graph.is_edge(here, hop):
-            raise ActionError(
-                f"episode {result.instr_id}: action path {action.path} hop {here} -> {hop} is not an edge of the "
-                f"navigation graph of scan {graph.scan}"
-            )
-        view_index = view_toward(graph, here, hop)
-        env.teleport(i, hop, view_index)
-        walked.append(hop)
-        result.submission.append([hop, view_heading(view_index), view_elevation(view_index)])
-    result.trajectory.append(walked)
+    def move(self, i: int, ob: dict, action: Action, record: EpisodeRecord) -> None:
+        sim = self.env.env.sims[i]
+        graph = self.env.connectivity.graph(sim.scan)
+        for hop in action.path:
+            view_index = view_toward(graph, sim.viewpoint, hop)
+            self.env.teleport(i, hop, view_index)
+            self.submissions[i].append([hop, view_heading(view_index), view_elevation(view_index)])
 
 
 def run_batch(env: R2RBatchEnv, agent: NavAgent, items: Sequence[dict],
               max_decisions: int = MAX_DECISIONS) -> list[EpisodeResult]:
     """Run one batch of at most ``env.batch_size`` episodes to the end; results in ``items`` order."""
-    if max_decisions < 1:
-        raise ValueError(f"max_decisions must be >= 1, got {max_decisions}")
-    observations = env.reset(list(items))
-    agent.reset_batch([to_agent_episode(item) for item in items])
-    results = []
-    for i, item in enumerate(items):
-        state = env.env.sims[i].getState()[0]
-        results.append(EpisodeResult(item["instr_id"], item["scan"], [[item["path"][0]]],
-                                     [[item["path"][0], state.heading, state.elevation]]))
-    active = list(range(len(items)))
-    privileged = agent.requires_privileged
-    for decision in range(max_decisions):
-        if not active:
-            break
-        current = [observations[i] if decision == 0 else env.observation(i) for i in active]
-        batch_obs = current if privileged else [strip_privileged(obs) for obs in current]
-        indices = None if len(active) == len(items) else list(active)
-        actions = agent.act_batch(batch_obs, indices)
-        if len(actions) != len(active):
-            raise ActionError(f"agent {agent.name!r} returned {len(actions)} actions for {len(active)} observations")
-        still_active = []
-        last = decision == max_decisions - 1
-        for i, action in zip(active, actions):
-            result = results[i]
-            result.decisions += 1
-            result.scores.append(action.scores)
-            if action.stop:
-                continue
-            _execute(env, i, action, result)
-            if last:
-                result.forced_stop = True
-            else:
-                still_active.append(i)
-        active = still_active
-    return results
+    harness = BuiltinHarness(env, items)
+    records = loop.run_batch(harness, agent, max_decisions)
+    return [EpisodeResult(item["instr_id"], item["scan"], record.trajectory, submission, record.decisions,
+                          record.forced_stop, record.scores)
+            for item, record, submission in zip(items, records, harness.submissions)]
 
 
 def run_episodes(env: R2RBatchEnv, agent: NavAgent, items: Iterable[dict], max_decisions: int = MAX_DECISIONS,
@@ -129,3 +102,9 @@ def run_episodes(env: R2RBatchEnv, agent: NavAgent, items: Iterable[dict], max_d
     if chunk:
         flush()
     return out
+
+
+strip_privileged = visible_observation
+"""A copy of a DUET observation without the keys an evaluation-mode agent must not read."""
+
+__all__ = ["ActionError", "BuiltinHarness", "EpisodeResult", "run_batch", "run_episodes", "strip_privileged"]

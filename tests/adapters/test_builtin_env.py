@@ -130,27 +130,35 @@ def test_bad_path_is_refused(world):
 
     env = R2RBatchEnv(world, "val_tiny", batch_size=1)
     start = next(item for item in env.data if item["path"][0] == "g00")
-    with pytest.raises(ActionError, match=rf"episode {start['instr_id']}: .*g00 -> g33 is not an edge"):
+    with pytest.raises(ActionError, match=rf"episode {start['instr_id']}: .*g00 -> g33 is not an observed edge"):
         run_episodes(env, Teleporter(), [start])
 
 
 def test_multi_hop_action_walks_every_hop(world):
+    plan = {"g00": ["g01"], "g01": ["g02"], "g02": ["g12"], "g12": ["g02", "g01", "g11"]}
+
     class Backtrack(Recorder):
         def act_batch(self, observations, indices=None):
-            out = []
-            for o in observations:
-                if o["viewpoint"] == "g00":
-                    out.append(Action.move(["g01", "g02", "g12"]))
-                else:
-                    out.append(Action.stop_here())
-            return out
+            return [Action.move(plan[o["viewpoint"]]) if o["viewpoint"] in plan else Action.stop_here()
+                    for o in observations]
 
     env = R2RBatchEnv(world, "val_tiny", batch_size=1)
     item = dict(env.data[0], path=["g00", "g01"], instr_id="x_0")
     (r,) = run_episodes(env, Backtrack(), [item])
-    assert r.trajectory == [["g00"], ["g01", "g02", "g12"]]
-    assert [t[0] for t in r.submission] == ["g00", "g01", "g02", "g12"]
+    assert r.trajectory == [["g00"], ["g01"], ["g02"], ["g12"], ["g02", "g01", "g11"]]
+    assert [t[0] for t in r.submission] == ["g00", "g01", "g02", "g12", "g02", "g01", "g11"]
     assert r.submission[-1][1] == pytest.approx(0.0)  # moved along +y: faces heading 0
+
+
+def test_a_hop_over_an_unobserved_edge_is_refused(world):
+    class Shortcut(Recorder):
+        def act_batch(self, observations, indices=None):
+            return [Action.move(["g01", "g02"]) for _ in observations]  # g01's edges not yet observed
+
+    env = R2RBatchEnv(world, "val_tiny", batch_size=1)
+    item = dict(env.data[0], path=["g00", "g01"], instr_id="x_0")
+    with pytest.raises(ActionError, match="episode x_0: hop g01 -> g02 is not an observed edge"):
+        run_episodes(env, Shortcut(), [item])
 
 
 def test_random_agent_is_seeded_and_bounded(world):
