@@ -1,10 +1,11 @@
 """TagaVLM as a navigating agent: topological map -> INP -> STAR-Att VLM -> one action per step.
 
 Harness-independent (:class:`~tagavlm_plugin.agent_api.NavAgent`): any harness that hands over
-DUET-shaped observations drives it with ``reset_batch`` / ``act_batch``. Per episode the agent keeps
+typed :class:`~tagavlm_plugin.agent_api.Observation` objects drives it with ``reset_batch`` /
+``act_batch``. Per episode the agent keeps
 
 * a :class:`~tagavlm_plugin.topo_map.TopoMap`, updated from each observation's ``viewpoint``,
-  ``position`` and ``candidate`` list (``viewpointId``, ``position``, ``pointId``);
+  ``position`` and ``candidates`` (each a viewpoint, its position and the view it is seen in);
 * a visual-token cache keyed on the node image spec (:class:`~tagavlm_plugin.prompt.NodeImage`), so
   a panorama or a candidate's view strip is encoded once per episode: a candidate's spec changes
   (and is encoded again) only when another visited node sees it;
@@ -51,7 +52,7 @@ from typing import Any, Literal, Sequence
 import torch
 from transformers import DynamicCache
 
-from .agent_api import Action, Episode, NavAgent
+from .agent_api import Action, Episode, NavAgent, Observation, as_observation
 from .config_utils import AGENT_OPTIONS_SECTION, ConfigError, from_dict, read_agent_options
 from .constants import MAX_DECISIONS
 from .image_stores import ImageStore, ImageStoreConfig, node_image, open_image_store
@@ -277,14 +278,8 @@ class _EpisodeState:
         return self.visual_tokens if pooled else self.unpooled_tokens
 
 
-def _candidates(ob: dict) -> list[CandidateObs]:
-    out = []
-    for k, cand in enumerate(ob["candidate"]):
-        try:
-            out.append(CandidateObs(cand["viewpointId"], cand["position"], int(cand["pointId"])))
-        except KeyError as exc:
-            raise KeyError(f"observation {ob.get('instr_id', '?')}: candidate[{k}] lacks key {exc.args[0]!r}") from None
-    return out
+def _candidates(ob: Observation) -> list[CandidateObs]:
+    return [CandidateObs(c.viewpoint, c.position, c.view_index) for c in ob.candidates]
 
 
 class TagaVLMAgent(NavAgent):
@@ -296,6 +291,7 @@ class TagaVLMAgent(NavAgent):
 
     name = "tagavlm"
     requires_privileged = False
+    typed_observations = True
 
     def __init__(self, config: TagaVLMAgentConfig, model: Any, tokenizer: Any, image_store: ImageStore) -> None:
         self.config = config
@@ -360,7 +356,7 @@ class TagaVLMAgent(NavAgent):
     def reset_batch(self, episodes: Sequence[Episode]) -> None:
         self._states = [_EpisodeState(episode) for episode in episodes]
 
-    def act_batch(self, observations: Sequence[dict], indices: Sequence[int] | None = None) -> list[Action]:
+    def act_batch(self, observations: Sequence[Observation], indices: Sequence[int] | None = None) -> list[Action]:
         indices = list(range(len(observations))) if indices is None else list(indices)
         if len(indices) != len(observations):
             raise ValueError(f"act_batch: {len(observations)} observations but {len(indices)} indices")
@@ -397,15 +393,16 @@ class TagaVLMAgent(NavAgent):
         return self.fidelity.pool_single_image or len(prompt.nodes) > 1
 
     # ------------------------------------------------------------------ per step
-    def _observe(self, st: _EpisodeState, ob: dict) -> _EpisodeState:
-        try:
-            viewpoint, position = ob["viewpoint"], ob["position"]
-            candidates = _candidates(ob)
-        except KeyError as exc:
-            raise KeyError(f"observation lacks key {exc.args[0]!r} (TagaVLM reads viewpoint, position, "
-                           f"candidate)") from None
-        instr_id = ob.get("instr_id")
-        if instr_id is not None and str(instr_id) != st.episode.instr_id:
+    def _observe(self, st: _EpisodeState, ob: Observation) -> _EpisodeState:
+        ob = as_observation(ob)
+        for name in ("position", "candidates"):
+            if getattr(ob, name) is None:
+                raise KeyError(f"observation of {ob.instr_id or st.episode.instr_id} has no {name} "
+                               f"(TagaVLM reads viewpoint, position, candidates)")
+        viewpoint, position = ob.viewpoint, ob.position
+        candidates = _candidates(ob)
+        instr_id = ob.instr_id
+        if instr_id is not None and instr_id != st.episode.instr_id:
             raise ValueError(f"observation of {instr_id} passed for episode {st.episode.instr_id} "
                              "(act_batch indices do not match reset_batch)")
         if st.expected_viewpoint is not None and viewpoint != st.expected_viewpoint:

@@ -28,7 +28,6 @@ import abc
 import json
 import math
 import os
-import struct
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -39,7 +38,7 @@ import numpy as np
 from PIL import Image
 
 from .constants import HORIZON_ROW, NUM_VIEWS, VIEWS_PER_ROW
-from .errors import UserInputError
+from .image_files import IMAGE_DECODE_ERRORS, ImageStoreError, open_rgb  # noqa: F401  (re-exported)
 
 ChannelOrder = Literal["rgb", "bgr-as-stored"]
 """``rgb``: convert the HDF5's BGR arrays to RGB (correct colours). ``bgr-as-stored``: hand the
@@ -71,34 +70,12 @@ SkyboxFaces = Literal["sides", "all"]
 """``sides``: the four side faces (a 360° strip without the floor/ceiling faces); ``all``: the file."""
 
 
-IMAGE_DECODE_ERRORS = (OSError, SyntaxError, ValueError, TypeError, IndexError, EOFError, struct.error,
-                       Image.DecompressionBombError)
-"""What PIL raises for a corrupt or truncated file (``UnidentifiedImageError`` is an ``OSError``;
-its plugins signal bad chunks with ``SyntaxError`` / ``struct.error``)."""
-
-
-class ImageStoreError(UserInputError, ValueError):
-    """An image file or HDF5 entry that exists but cannot be read; the message names the file (and key)."""
-
-
 def _check_view_index(view_index: int) -> int:
     if isinstance(view_index, bool) or not isinstance(view_index, (int, np.integer)):
         raise TypeError(f"view_index must be an integer in [0, {NUM_VIEWS}), got {view_index!r}")
     if not 0 <= int(view_index) < NUM_VIEWS:
         raise ValueError(f"view_index must be in [0, {NUM_VIEWS}), got {view_index}")
     return int(view_index)
-
-
-def open_rgb(path: Path) -> Image.Image:
-    """Load an image file fully (so no file handle stays open) as RGB."""
-    if not path.is_file():
-        raise FileNotFoundError(f"image file not found: {path}")
-    try:
-        with Image.open(path) as img:
-            return img.convert("RGB")
-    except IMAGE_DECODE_ERRORS as error:
-        message = " ".join(str(error).split()) or type(error).__name__
-        raise ImageStoreError(f"{path}: not a readable image (corrupt or truncated?): {message}") from None
 
 
 class ImageStore(abc.ABC):

@@ -66,6 +66,7 @@ from PIL import Image
 
 from .constants import NUM_VIEWS
 from .geometry import view_angles
+from .image_files import open_rgb
 
 NUM_FACES = 6
 """Faces of a cube map."""
@@ -511,11 +512,9 @@ def sami_face_paths(root: str | os.PathLike, scan: str, viewpoint: str) -> list[
 
 
 def _read_rgb(path: Path) -> np.ndarray:
-    """A skybox file as RGB; missing or undecodable files raise errors naming them (``image_stores.open_rgb``)."""
+    """A skybox file as RGB; missing or undecodable files raise errors naming them (``image_files.open_rgb``)."""
     if not path.is_file():
         raise FileNotFoundError(f"skybox image not found: {path}")
-    from .image_stores import open_rgb  # image_stores imports this module lazily; no cycle at import time
-
     return np.asarray(open_rgb(path))
 
 

@@ -67,7 +67,7 @@ class CandidateObs:
     """A navigable neighbour observed from the current viewpoint.
 
     ``view_index`` is the discrete view (``12·row + col``, see ``constants``) in which the
-    neighbour is seen from the observing viewpoint: DUET's ``candidate[i]['pointId']``.
+    neighbour is seen from the observing viewpoint (``agent_api.CandidateView.view_index``).
     """
 
     viewpoint: str
@@ -117,7 +117,7 @@ class TopoMap:
     ) -> None:
         """The agent arrived at ``viewpoint`` (now current and visited) and observes ``candidates``.
 
-        A candidate equal to ``viewpoint`` itself (MatterSim's ``navigableLocations[0]``) and
+        A candidate equal to ``viewpoint`` itself (a simulator may list the current viewpoint) and
         repeated candidates are ignored. Positions of already known nodes keep their first value.
         Cost: O(K·deg + K²) for K nodes so far.
         """

@@ -1,5 +1,7 @@
 """Shared test fixtures: the repository root on ``sys.path`` and the real-data location.
 
+Importing ``harness_adapters`` registers its DUET-dict observation converter for every test.
+
 Real R2R data is never copied into the repository. Tests that need it take the ``data_dir``
 fixture, which reads ``TAGAVLM_DATA_DIR`` (a folder holding ``r2r/`` and ``connectivity/``) or
 falls back to ``../shared/data`` next to the repository, and skips with instructions otherwise.
@@ -15,6 +17,10 @@ import pytest
 REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
+
+# Plugin tests hand DUET-shaped dicts straight to the agents, as a DUET user does; importing the
+# adapters registers the converter that turns them into agent_api.Observation.
+import harness_adapters  # noqa: E402, F401
 
 DEFAULT_DATA_DIR = REPO_ROOT.parent / "shared" / "data"
 

@@ -1,6 +1,6 @@
 """Baseline agents behind the same :class:`NavAgent` contract as TagaVLM.
 
-- ``ShortestAgent``: oracle, privileged (reads ``gt_path``); one hop per decision along the
+- ``ShortestAgent``: oracle, privileged (reads ``Observation.ground_truth_path``); one hop per decision along the
   geodesic shortest path to the goal, then stop. A sanity check of the harness: SR/OSR/SPL 100.
 - ``RandomAgent``: seeded random walk; each decision moves to a uniformly drawn candidate
   (unvisited ones preferred) and it stops after ``max_moves`` moves (5, comparable with the R2R
@@ -14,7 +14,7 @@ import random
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
-from tagavlm_plugin.agent_api import Action, Episode, NavAgent
+from tagavlm_plugin.agent_api import Action, Episode, NavAgent, Observation, as_observation
 
 DEFAULT_RANDOM_MOVES = 5
 """Moves of the random walk (the R2R paper's random baseline takes five forward steps)."""
@@ -25,6 +25,7 @@ class ShortestAgent(NavAgent):
 
     name = "shortest"
     requires_privileged = True
+    typed_observations = True
 
     def __init__(self, shortest_paths: Mapping[str, Mapping[str, Mapping[str, list[str]]]]) -> None:
         self.shortest_paths = shortest_paths
@@ -32,19 +33,19 @@ class ShortestAgent(NavAgent):
     def reset_batch(self, episodes: Sequence[Episode]) -> None:
         self.episodes = list(episodes)
 
-    def act_batch(self, observations: Sequence[dict], indices: Sequence[int] | None = None) -> list[Action]:
+    def act_batch(self, observations: Sequence[Observation], indices: Sequence[int] | None = None) -> list[Action]:
         actions = []
-        for obs in observations:
-            if "gt_path" not in obs:
-                raise KeyError("ShortestAgent needs the privileged 'gt_path' observation key")
-            goal = obs["gt_path"][-1]
-            if obs["viewpoint"] == goal:
+        for obs in (as_observation(ob, privileged=True) for ob in observations):
+            if obs.ground_truth_path is None:
+                raise KeyError("ShortestAgent needs the privileged ground-truth path ('gt_path' of a DUET observation)")
+            goal = obs.ground_truth_path[-1]
+            if obs.viewpoint == goal:
                 actions.append(Action.stop_here())
             else:
-                path = self.shortest_paths[obs["scan"]][obs["viewpoint"]].get(goal)
+                path = self.shortest_paths[obs.scan][obs.viewpoint].get(goal)
                 if path is None:
-                    raise ValueError(f"episode {obs['instr_id']}: the goal {goal} is not reachable from "
-                                     f"{obs['viewpoint']} on the navigation graph of scan {obs['scan']}")
+                    raise ValueError(f"episode {obs.instr_id}: the goal {goal} is not reachable from "
+                                     f"{obs.viewpoint} on the navigation graph of scan {obs.scan}")
                 actions.append(Action.move(path[1:2]))
         return actions
 
@@ -67,6 +68,7 @@ class RandomAgent(NavAgent):
     """Seeded random walk over the candidates, at most ``max_moves`` moves."""
 
     name = "random"
+    typed_observations = True
 
     def __init__(self, seed: int = 0, max_moves: int = DEFAULT_RANDOM_MOVES) -> None:
         self.seed = seed
@@ -80,11 +82,11 @@ class RandomAgent(NavAgent):
         self._moves = [0] * len(self._episodes)
         self._visited = [{ep.start_viewpoint} for ep in self._episodes]
 
-    def act_batch(self, observations: Sequence[dict], indices: Sequence[int] | None = None) -> list[Action]:
+    def act_batch(self, observations: Sequence[Observation], indices: Sequence[int] | None = None) -> list[Action]:
         indices = range(len(observations)) if indices is None else indices
         actions = []
         for k, obs in zip(indices, observations):
-            candidates = [c["viewpointId"] for c in obs["candidate"]]
+            candidates = as_observation(obs).candidate_viewpoints()
             if self._moves[k] >= self.max_moves or not candidates:
                 actions.append(Action.stop_here())
                 continue
@@ -100,9 +102,10 @@ class StopAgent(NavAgent):
     """Never moves."""
 
     name = "stop"
+    typed_observations = True
 
     def reset_batch(self, episodes: Sequence[Episode]) -> None:
         pass
 
-    def act_batch(self, observations: Sequence[dict], indices: Sequence[int] | None = None) -> list[Action]:
+    def act_batch(self, observations: Sequence[Observation], indices: Sequence[int] | None = None) -> list[Action]:
         return [Action.stop_here() for _ in observations]
