@@ -50,11 +50,11 @@ from pathlib import Path
 from typing import Any, Literal, Sequence
 
 import torch
-from transformers import DynamicCache
 
 from .agent_api import Action, Episode, NavAgent, Observation, as_observation
 from .config_utils import AGENT_OPTIONS_SECTION, ConfigError, from_dict, read_agent_options
 from .constants import MAX_DECISIONS
+from .decoding import ConstrainedDecoder, DecodingContext, decoder_class, decoder_names
 from .image_stores import ImageStore, ImageStoreConfig, node_image, open_image_store
 from .processing import TagaVLMProcessor
 from .prompt import (
@@ -68,12 +68,9 @@ from .prompt import (
     NodeOrder,
     PromptConfig,
     build_prompt,
-    parse_answer_authors,
-    valid_answer_index,
 )
 from .topo_map import CandidateObs, TopoMap
 
-DecodeMode = Literal["constrained", "generate"]
 BudgetFallback = Literal["best_scored", "authors"]
 DType = Literal["float32", "bfloat16", "float16"]
 TORCH_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
@@ -156,8 +153,9 @@ class TagaVLMAgentConfig:
     :class:`FidelityOptions` switch, ``decode`` and ``budget_fallback`` not set explicitly."""
     fidelity: FidelityOptions = field(default_factory=FidelityOptions)
     """Single switches of the profile (``docs/FIDELITY.md``); unset ones follow ``compat``."""
-    decode: DecodeMode | None = None
-    """``constrained``: score every valid answer; ``generate``: free greedy generation + parsing.
+    decode: str | None = None
+    """The decoder (:mod:`tagavlm_plugin.decoding`'s registry): ``constrained`` scores every valid
+    answer; ``generate`` is free greedy generation + parsing; any registered name works.
     Unset: the profile's (``ours``: constrained, ``authors``: generate)."""
     budget_fallback: BudgetFallback | None = None
     """At the last decision: ``best_scored`` = go to the node with the highest stop probability
@@ -188,8 +186,6 @@ class TagaVLMAgentConfig:
             raise ConfigError(f"compat: {self.compat!r} is not one of {list(PROFILES)}")
         profile = PROFILES[self.compat]
         if isinstance(self.fidelity, dict):
-            from .config_utils import from_dict
-
             self.fidelity = from_dict(FidelityOptions, self.fidelity, "fidelity")
         unset = [f.name for f in dataclasses.fields(FidelityOptions) if getattr(self.fidelity, f.name) is None]
         self.fidelity = dataclasses.replace(self.fidelity, **{name: profile[name] for name in unset})
@@ -207,13 +203,15 @@ class TagaVLMAgentConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ConfigError(f"{name}: must be an integer >= 1, got {value!r}")
-        if self.decode not in ("constrained", "generate"):
-            raise ConfigError(f"decode: {self.decode!r} is not one of ['constrained', 'generate']")
+        if self.decode not in decoder_names():
+            raise ConfigError(f"decode: {self.decode!r} is not one of {decoder_names()}")
         if self.budget_fallback not in ("best_scored", "authors"):
             raise ConfigError(f"budget_fallback: {self.budget_fallback!r} is not one of ['best_scored', 'authors']")
-        if self.budget_fallback == "best_scored" and self.decode != "constrained":
-            raise ConfigError("budget_fallback: 'best_scored' needs stop probabilities, which only "
-                              "decode: constrained computes; use budget_fallback: authors with decode: generate")
+        if self.budget_fallback == "best_scored" and not decoder_class(self.decode).scores_answers:
+            scoring = [name for name in decoder_names() if decoder_class(name).scores_answers]
+            raise ConfigError(f"budget_fallback: 'best_scored' needs stop probabilities, which decode: "
+                              f"{self.decode} does not compute (decoders that do: {scoring}); use "
+                              f"budget_fallback: authors with decode: {self.decode}")
         if self.dtype not in TORCH_DTYPES:
             raise ConfigError(f"dtype: {self.dtype!r} is not one of {list(TORCH_DTYPES)}")
         try:
@@ -313,6 +311,12 @@ class TagaVLMAgent(NavAgent):
         self._vocab_limit = min(len(tokenizer), vocab_size) if self.fidelity.vocabulary == "tokenizer" else vocab_size
         """Answers are read from logits[..., :limit] (the authors' loader truncates the LM head to it)."""
         self._suppressed = self._suppressed_token_ids(vocab_size)
+        self.decoder = decoder_class(config.decode)(DecodingContext(
+            model=self.model, tokenizer=tokenizer, processor=self.processor, device=self.device,
+            vocab_limit=self._vocab_limit, end_id=self._end_id, pad_id=int(self.processor.pad_token_id),
+            suppressed=self._suppressed, answer_tokens=self._answer_tokens,
+            continuation_batch_size=config.continuation_batch_size, max_new_tokens=config.max_new_tokens,
+            answer_parsing=self.fidelity.answer_parsing))
 
     def fidelity_report(self) -> dict[str, Any]:
         """The compatibility profile and every resolved switch (see :class:`FidelityOptions`)."""
@@ -415,12 +419,7 @@ class TagaVLMAgent(NavAgent):
         inputs = self._model_inputs(states, prompts, pooled)
         started = time.perf_counter()
         with torch.inference_mode():
-            if self.config.decode == "constrained":
-                probabilities = self._score_answers(inputs, prompts)
-                choices = [max(p, key=p.get) for p in probabilities]  # first max wins: stop, then node order
-            else:
-                probabilities = [None] * len(prompts)
-                choices = self._generate(inputs, prompts)
+            choices, probabilities = self.decoder.decide(inputs, prompts)
         self.stats.model_seconds += time.perf_counter() - started
         return [self._to_action(st, prompt, answer, probs)
                 for st, prompt, answer, probs in zip(states, prompts, choices, probabilities)]
@@ -536,88 +535,13 @@ class TagaVLMAgent(NavAgent):
             ids = self._answer_ids[answer] = self.processor.encode_text(answer + ANSWER_END)
         return ids
 
-    # ------------------------------------------------------------------ decoding
     def _score_answers(self, inputs: dict[str, torch.Tensor], prompts: list[NavPrompt]) -> list[dict[str, float]]:
-        """P(answer) for every valid answer of every prompt, normalised per prompt."""
-        out = self.model(**inputs, use_cache=True, logits_to_keep=1)
-        limit = self._vocab_limit
-        first = out.logits[:, -1, :limit].float().log_softmax(-1)  # (B, V)
-        prompt_mask = out.attention_mask if out.attention_mask is not None else inputs["attention_mask"]  # (B, L')
-        cache = out.cache
-        rows, answers, token_lists = [], [], []
-        for r, prompt in enumerate(prompts):
-            for answer in prompt.valid_actions:
-                rows.append(r)
-                answers.append(answer)
-                token_lists.append(self._answer_tokens(answer))
-        log_probs = [float(first[r, ids[0]]) for r, ids in zip(rows, token_lists)]
-        step = self.config.continuation_batch_size
-        for start in range(0, len(rows), step):
-            chunk = range(start, min(start + step, len(rows)))
-            width = max(len(token_lists[j]) for j in chunk) - 1
-            if width == 0:
-                continue
-            ids = torch.full((len(chunk), width), int(self.processor.pad_token_id), dtype=torch.long)  # (C, A)
-            mask = torch.zeros((len(chunk), width), dtype=torch.long)  # (C, A)
-            for c, j in enumerate(chunk):
-                feed = token_lists[j][:-1]  # the last token is predicted, never fed
-                ids[c, :len(feed)] = torch.tensor(feed, dtype=torch.long)
-                mask[c, :len(feed)] = 1
-            row_index = torch.tensor([rows[j] for j in chunk], device=self.device)
-            ids, mask = ids.to(self.device), mask.to(self.device)
-            cont = self.model(
-                input_ids=ids,
-                attention_mask=torch.cat([prompt_mask[row_index], mask], dim=1),  # (C, L' + A)
-                cache=_select_rows(cache, row_index),
-                use_cache=True,
-                star_prompt_length=inputs.get("star_prompt_length"),  # the continuation is generated text
-            )
-            step_logp = cont.logits[..., :limit].float().log_softmax(-1)  # (C, A, V)
-            for c, j in enumerate(chunk):
-                targets = token_lists[j][1:]
-                positions = torch.arange(len(targets), device=self.device)
-                log_probs[j] += float(step_logp[c, positions, torch.tensor(targets, device=self.device)].sum())
-        result: list[dict[str, float]] = [{} for _ in prompts]
-        for r in range(len(prompts)):
-            members = [j for j in range(len(rows)) if rows[j] == r]
-            normalised = torch.tensor([log_probs[j] for j in members], dtype=torch.float64).softmax(0)
-            result[r] = {answers[j]: float(p) for j, p in zip(members, normalised)}
-        return result
-
-    def _generate(self, inputs: dict[str, Any], prompts: list[NavPrompt]) -> list[str]:
-        """Greedy generation + parsing; unparseable or invalid answers become stop (the authors' rule).
-
-        :meth:`_suppressed_token_ids` are masked at every step, so ``<image>`` (which the next step
-        would read as a placeholder) and other specials outside the answers are never produced.
-        """
-        generated = self.model.generate(
-            **inputs,
-            max_new_tokens=self.config.max_new_tokens,
-            do_sample=False,
-            eos_token_id=self._end_id,
-            pad_token_id=int(self.processor.pad_token_id),
-            suppress_tokens=self._suppressed or None,
-        )
-        new_tokens = generated[:, inputs["input_ids"].shape[1]:]  # (B, new)
-        choices = []
-        for prompt, tokens in zip(prompts, new_tokens):
-            text = self.tokenizer.decode(tokens.tolist(), skip_special_tokens=False)
-            if self.fidelity.answer_parsing == "authors":
-                index: int | None = parse_answer_authors(text, len(prompt.nodes))
-                index = index if index in prompt.valid_targets else None  # the node stood on -> stop
-            else:
-                index = valid_answer_index(text, prompt.valid_targets)
-            target = None if index is None else prompt.valid_targets[index]
-            choices.append(prompt.answer_text(target, with_end=False))
-        return choices
-
-
-def _select_rows(cache: DynamicCache, rows: torch.Tensor) -> DynamicCache:
-    """A new cache holding batch rows ``rows`` of ``cache`` (repeats allowed); ``cache`` is untouched."""
-    selected = DynamicCache()
-    for layer_idx, layer in enumerate(cache.layers):
-        selected.update(layer.keys.index_select(0, rows), layer.values.index_select(0, rows), layer_idx)
-    return selected
+        """P(answer) for every valid answer of every prompt, normalised per prompt (the constrained
+        decoder's scores, whichever decoder the agent runs)."""
+        decoder = self.decoder
+        if not isinstance(decoder, ConstrainedDecoder):
+            decoder = ConstrainedDecoder(decoder.context)
+        return decoder.probabilities(inputs, prompts)
 
 
 __all__ = ["TagaVLMAgent", "TagaVLMAgentConfig", "AgentStats", "load_agent_config", "STOP_KEY"]

@@ -94,22 +94,21 @@ def room_lookup(data_dir: str | Path) -> dict[tuple[str, str], int] | None:
 
 
 def _answer_log_probs(model: Any, batch: Any, blank: bool, no_distances: bool) -> list[float]:
-    """Summed log-probability of each row's answer tokens after its prompt."""
+    """Summed log-probability of each row's answer tokens after its prompt: the agent's answer
+    scorer (``decoding.AnswerScorer``) on the model's device, pixels in the model's dtype."""
     import torch
 
-    inputs = batch.model_inputs("cpu")
+    from tagavlm_plugin.decoding import AnswerScorer
+
+    scorer = AnswerScorer(model)
+    inputs = batch.model_inputs(scorer.device)
+    inputs["pixel_values"] = inputs["pixel_values"].to(model.dtype)
     if blank:
         inputs["pixel_values"] = torch.zeros_like(inputs["pixel_values"])
     if no_distances:
         inputs["node_distances"] = torch.zeros_like(inputs["node_distances"])
-    width = batch.answer_width
     with torch.no_grad():
-        logits = model(**inputs, logits_to_keep=width + 1).logits[:, :-1, :].float()  # (B, W, V)
-    targets = batch.labels[:, -width:]  # (B, W)
-    log_probs = torch.log_softmax(logits, dim=-1)
-    mask = targets >= 0
-    picked = log_probs.gather(-1, targets.clamp(min=0).unsqueeze(-1)).squeeze(-1)  # (B, W)
-    return (picked * mask).sum(-1).tolist()
+        return scorer.score_teacher_forced(inputs, batch.labels, batch.answer_width)
 
 
 def check_modes(modes: Iterable[str]) -> list[str]:
@@ -183,19 +182,23 @@ def probe_decisions(model: Any, tokenizer: Any, image_store: Any, sap_paths: Seq
 def probe_checkpoint(checkpoint: str | Path, data_dir: str | Path, split: str, image_store_config: Any,
                      prompt_config: Any = None, max_instructions: int | None = 150, max_samples: int = 300,
                      modes: Iterable[str] = DEFAULT_MODES, work_dir: str | Path | None = None, seed: int = 0,
-                     progress: bool = False) -> DecisionReport:
+                     progress: bool = False, device: str = "cpu", dtype: str = "float32") -> DecisionReport:
     """Build SAP samples of ``split`` of ``data_dir`` (first ``max_instructions``) into ``work_dir``
-    (default: a temporary folder) and probe ``checkpoint`` on them (``progress``: a bar over them)."""
+    (default: a temporary folder) and probe ``checkpoint`` on them (``progress``: a bar over them),
+    with the model on ``device`` in ``dtype`` (``float32``, ``bfloat16``, ``float16``)."""
     import tempfile
 
     import torch
 
     from harness_adapters.builtin.sap_builder import SapBuildConfig, build_sap, r2r_split_source
+    from tagavlm_plugin.agent import TORCH_DTYPES
     from tagavlm_plugin.checkpoints import load_tagavlm
     from tagavlm_plugin.image_stores import open_image_store
 
-    model, tokenizer = load_tagavlm(Path(checkpoint))
-    model = model.to(torch.float32)
+    if dtype not in TORCH_DTYPES:
+        raise ValueError(f"dtype: {dtype!r} is not one of {list(TORCH_DTYPES)}")
+    model, tokenizer = load_tagavlm(Path(checkpoint), device=device)
+    model = model.to(device=torch.device(device), dtype=TORCH_DTYPES[dtype])
     store = open_image_store(image_store_config)
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(work_dir) if work_dir is not None else Path(tmp) / "sap"
