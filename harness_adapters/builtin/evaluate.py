@@ -459,7 +459,7 @@ def _run_evaluation(cfg: EvalConfig, stream: Any, ctx: Any) -> EvalOutcome:
     from .run_folder import verify_holder
     from .runner import run_episodes
     from .sharding import shard_items
-    from .submission import validate_submission
+    from .submission import build_submission, write_submission
 
     prep = ctx.step(lambda: _prepare(cfg))
     folder = ctx.step(lambda: open_run_folder(prep.output, RUN_KIND, RUN_MARKERS, lock=ctx.is_main))
@@ -531,10 +531,9 @@ def _run_evaluation(cfg: EvalConfig, stream: Any, ctx: Any) -> EvalOutcome:
             _write_bytes_atomic(results_path, canonical)
         for path in _rank_files(prep.output):
             path.unlink()
-        submission = [{"instr_id": r["instr_id"], "trajectory": r["submission"]} for r in ordered]
-        validate_submission(submission, prep.env.data, prep.env.connectivity, require_all=cfg.max_episodes is None)
-        submission_path = prep.output / SUBMISSION_FILE.format(split=cfg.split)
-        _write_json_atomic(submission_path, submission)
+        submission_path = write_submission(prep.output / SUBMISSION_FILE.format(split=cfg.split),
+                                           build_submission(ordered), prep.env.data, prep.env.connectivity,
+                                           require_all=cfg.max_episodes is None)
         metrics: dict[str, Any] = {"agent": cfg.agent, "split": cfg.split, "episodes": len(ordered)}
         if prep.has_gt:
             metrics.update(aggregate([r["metrics"] for r in ordered]))

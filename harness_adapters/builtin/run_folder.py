@@ -34,6 +34,14 @@ RANK_ENV = "RANK"
 """Global rank set by ``torchrun`` / ``accelerate launch``; absent in a single process."""
 
 
+def write_json_atomic(path: Path, data: Any) -> None:
+    """Write ``data`` as indented JSON (+ newline) through a temporary file and a rename, so a
+    killed run leaves the old file or the new one, never half of one."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
+
+
 class RunFolderError(ConfigError):
     """The output folder cannot be used (in use, unrelated content, not writable); names the folder."""
 

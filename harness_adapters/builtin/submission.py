@@ -8,7 +8,6 @@ leaderboard rejection only says "invalid".
 """
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -16,6 +15,7 @@ from pathlib import Path
 from tagavlm_plugin.errors import read_json_file
 
 from .connectivity import Connectivity
+from .run_folder import write_json_atomic
 
 TRIPLE_LEN = 3
 
@@ -25,7 +25,8 @@ class SubmissionError(ValueError):
 
 
 def build_submission(results: Iterable) -> list[dict]:
-    """Submission entries from runner :class:`EpisodeResult` objects (or dicts with ``submission``)."""
+    """Submission entries from runner :class:`EpisodeResult` objects (or ``results.jsonl`` records,
+    dicts with ``instr_id`` and ``submission``)."""
     out = []
     for r in results:
         instr_id = r["instr_id"] if isinstance(r, dict) else r.instr_id
@@ -36,11 +37,12 @@ def build_submission(results: Iterable) -> list[dict]:
 
 def write_submission(path: str | Path, entries: Sequence[dict], episodes: Sequence[dict] | None = None,
                      connectivity: Connectivity | None = None, require_all: bool = True) -> Path:
-    """Write ``entries`` as JSON, validating them first when ``episodes`` and ``connectivity`` are given."""
+    """Write ``entries`` as indented JSON (atomically; ``tagavlm eval``'s ``submit_{split}.json``),
+    validating them first when ``episodes`` and ``connectivity`` are given."""
     if episodes is not None and connectivity is not None:
         validate_submission(entries, episodes, connectivity, require_all=require_all)
     path = Path(path)
-    path.write_text(json.dumps(list(entries)), encoding="utf-8")
+    write_json_atomic(path, list(entries))
     return path
 
 
