@@ -295,7 +295,9 @@ def build_tagavlm_from_args(args: Any) -> NavAgent:
                          f"another registry agent, or agent=")
     from tagavlm_plugin.agent import TagaVLMAgent, load_agent_config
 
+    from .camera_poses import open_image_store
+
     config = load_agent_config(path, list(getattr(args, TAGAVLM_OVERRIDES_ARG, None) or []))
-    return TagaVLMAgent.from_config(config)
+    return TagaVLMAgent.from_config(config, image_store=open_image_store(config.image_store))
 
 

@@ -336,9 +336,10 @@ class TagaVLMAgent(NavAgent):
         return sorted(suppressed)
 
     @classmethod
-    def from_config(cls, config: TagaVLMAgentConfig) -> "TagaVLMAgent":
+    def from_config(cls, config: TagaVLMAgentConfig, image_store: ImageStore | None = None) -> "TagaVLMAgent":
         """Load the checkpoint (any layout ``checkpoints.load_tagavlm`` reads; local files only), its
-        tokenizer (or ``config.tokenizer``), and open the image store."""
+        tokenizer (or ``config.tokenizer``), and open the image store unless ``image_store`` is given
+        (harness adapters pass one: ``skybox_render`` needs the camera poses they read)."""
         if config.checkpoint is None:
             raise ConfigError("checkpoint: a local checkpoint folder is required to build TagaVLM")
         if not Path(config.checkpoint).is_dir():
@@ -347,7 +348,8 @@ class TagaVLMAgent(NavAgent):
             raise ConfigError(f"tokenizer: {config.tokenizer} is not a folder")
         from .checkpoints import load_tagavlm, load_tokenizer
 
-        image_store = open_image_store(config.image_store)  # fail on a bad path before loading weights
+        if image_store is None:
+            image_store = open_image_store(config.image_store)  # fail on a bad path before loading weights
         model, tokenizer = load_tagavlm(config.checkpoint, torch_dtype=TORCH_DTYPES[config.dtype], device=config.device)
         if config.tokenizer is not None:
             tokenizer = load_tokenizer(config.tokenizer)

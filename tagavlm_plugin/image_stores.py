@@ -25,14 +25,13 @@ HDF5 file that is not one, a view array of the wrong dtype) raises :class:`Image
 from __future__ import annotations
 
 import abc
-import json
 import math
 import os
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Sequence
+from typing import Any, Callable, Literal, Sequence
 
 import numpy as np
 from PIL import Image
@@ -63,8 +62,8 @@ SKYBOX_SIDE_FACES = slice(1, 5)
 IMAGE_STORE_KINDS = ("hdf5", "views", "skybox", "stitched", "skybox_render")
 """The ``kind`` values of :class:`ImageStoreConfig`."""
 
-DATA_DIR_ENV = "TAGAVLM_DATA_DIR"
-"""The data folder the CLI falls back to (``r2r/``, ``connectivity/``); ``skybox_render`` finds poses there."""
+PoseSource = Callable[[str, str], Sequence[float]]
+"""``poses(scan, viewpoint)`` -> the viewpoint's row-major 4x4 camera pose (16 numbers)."""
 
 SkyboxFaces = Literal["sides", "all"]
 """``sides``: the four side faces (a 360° strip without the floor/ceiling faces); ``all``: the file."""
@@ -282,8 +281,10 @@ class SkyboxRenderStore(ImageStore):
     ``root`` is a Matterport scans folder (``{root}/{scan}/matterport_skybox_images/``) holding, per
     viewpoint, either the ``{vp}_skybox_small.jpg`` strip or the six raw ``{vp}_skybox{0..5}_sami.jpg``
     faces (detected per viewpoint; the strip wins when both exist; raw faces are area-downsized to
-    512 px in memory as ``downsize_skybox.py`` does, without its JPEG round trip). The camera pose of
-    each viewpoint comes from ``{connectivity}/{scan}_connectivity.json``. Nothing is pre-rendered:
+    512 px in memory as ``downsize_skybox.py`` does, without its JPEG round trip). ``poses(scan,
+    viewpoint)`` gives each viewpoint's row-major 4x4 camera pose (the harness reads them, e.g.
+    ``harness_adapters.camera_poses.ConnectivityPoses`` from Matterport connectivity files; a
+    missing one raises an error naming its source). Nothing is pre-rendered:
     the first request for a viewpoint decodes its skybox into a cube texture (kept in an LRU of
     ``cache_viewpoints`` viewpoints, with the views rendered from it so far); each view is one
     sampling call of :class:`~tagavlm_plugin.skybox_renderer.SkyboxRenderer`.
@@ -294,7 +295,7 @@ class SkyboxRenderStore(ImageStore):
     which is what the authors' checkpoint was trained on.
     """
 
-    def __init__(self, root: str | os.PathLike, connectivity: str | os.PathLike, width: int = 640, height: int = 480,
+    def __init__(self, root: str | os.PathLike, poses: PoseSource, width: int = 640, height: int = 480,
                  vfov_deg: float = 60.0, channel_order: ChannelOrder = "rgb", faces: SkyboxFaces = "sides",
                  cache_viewpoints: int = 8, device: str = "cpu") -> None:
         from .skybox_renderer import Camera, SkyboxRenderer
@@ -305,39 +306,22 @@ class SkyboxRenderStore(ImageStore):
             raise ValueError(f"faces must be 'sides' or 'all', got {faces!r}")
         if cache_viewpoints < 1:
             raise ValueError(f"cache_viewpoints must be >= 1, got {cache_viewpoints}")
+        if not callable(poses):
+            raise TypeError(f"poses must be a callable (scan, viewpoint) -> 4x4 pose, got {type(poses).__name__}")
         self.root = Path(root)
-        self.connectivity = Path(connectivity)
+        self.poses = poses
         if not self.root.is_dir():
             raise FileNotFoundError(f"skybox folder not found: {self.root}")
-        if not self.connectivity.is_dir():
-            raise FileNotFoundError(f"connectivity folder not found: {self.connectivity}")
         self.channel_order: ChannelOrder = channel_order
         self.faces: SkyboxFaces = faces
         self.cache_viewpoints = cache_viewpoints
         self.renderer = SkyboxRenderer(Camera(width=width, height=height, vfov=math.radians(vfov_deg)), device=device)
-        self._poses: dict[str, dict[str, list[float]]] = {}
         self._entries: OrderedDict[tuple[str, str], _RenderedViewpoint] = OrderedDict()
         self._lock = threading.RLock()
 
-    def pose(self, scan: str, viewpoint: str) -> list[float]:
-        """The viewpoint's row-major 4x4 ``pose`` from the connectivity file (files read once per scan)."""
-        with self._lock:
-            poses = self._poses.get(scan)
-            if poses is None:
-                path = self.connectivity / f"{scan}_connectivity.json"
-                if not path.is_file():
-                    raise FileNotFoundError(f"connectivity file for scan {scan!r} not found: {path}")
-                try:
-                    items = json.loads(path.read_text(encoding="utf-8"))
-                    poses = {item["image_id"]: item["pose"] for item in items}
-                except (ValueError, TypeError, KeyError) as exc:
-                    raise ValueError(f"{path}: not a connectivity file with image_id/pose per viewpoint "
-                                     f"({exc})") from exc
-                self._poses[scan] = poses
-        if viewpoint not in poses:
-            where = self.connectivity / f"{scan}_connectivity.json"
-            raise FileNotFoundError(f"viewpoint {viewpoint!r} not in {where}")
-        return poses[viewpoint]
+    def pose(self, scan: str, viewpoint: str) -> Sequence[float]:
+        """The viewpoint's row-major 4x4 camera pose (from ``poses``)."""
+        return self.poses(scan, viewpoint)
 
     def _entry(self, scan: str, viewpoint: str) -> "_RenderedViewpoint":
         from .skybox_renderer import (
@@ -557,8 +541,9 @@ class ImageStoreConfig:
     """HDF5 and ``skybox_render`` views: ``bgr-as-stored`` gives the BGR order the authors' checkpoint
     was trained on."""
     connectivity: Path | None = None
-    """For ``skybox_render``: the folder of ``{scan}_connectivity.json`` (camera poses); unset, it is
-    ``$TAGAVLM_DATA_DIR/connectivity``."""
+    """For ``skybox_render``: the folder of ``{scan}_connectivity.json`` (camera poses), read by the
+    harness adapter that opens the store (``harness_adapters.camera_poses.open_image_store``; unset,
+    it is ``$TAGAVLM_DATA_DIR/connectivity``)."""
     render_width: int = 640
     render_height: int = 480
     render_vfov: float = 60.0
@@ -613,20 +598,19 @@ def _open_views(path: Path, cfg: ImageStoreConfig) -> ImageStore:
     return ViewFolderStore(path, ext=cfg.ext)
 
 
-def _render_connectivity(cfg: ImageStoreConfig) -> Path:
-    if cfg.connectivity is not None:
-        return cfg.connectivity
-    data_dir = os.environ.get(DATA_DIR_ENV)
-    if data_dir is None:
-        raise ValueError(f"image_store.connectivity: not set (kind 'skybox_render' needs the camera poses); "
-                         f"set it to the connectivity folder or set {DATA_DIR_ENV}")
-    return Path(data_dir) / "connectivity"
+def open_image_store(cfg: ImageStoreConfig, poses: PoseSource | None = None) -> ImageStore:
+    """Build the store ``cfg`` describes (files are checked now, images are read on demand).
 
-
-def open_image_store(cfg: ImageStoreConfig) -> ImageStore:
-    """Build the store ``cfg`` describes (files are checked now, images are read on demand)."""
+    ``poses``: the camera poses ``kind: skybox_render`` renders with (required there); a harness
+    adapter passes them (``harness_adapters.camera_poses.open_image_store`` reads
+    ``cfg.connectivity``).
+    """
     if cfg.path is None:
         raise ValueError(f"image store path is not set (kind {cfg.kind!r} needs path)")
+    if cfg.kind == "skybox_render" and poses is None:
+        raise ValueError("image_store kind 'skybox_render' needs camera poses: open it with "
+                         "harness_adapters.camera_poses.open_image_store (reads image_store.connectivity) "
+                         "or pass poses=")
     store: ImageStore
     if cfg.kind == "hdf5":
         store = HDF5ViewStore(cfg.path, channel_order=cfg.channel_order)
@@ -636,7 +620,7 @@ def open_image_store(cfg: ImageStoreConfig) -> ImageStore:
         views = _open_views(cfg.views_path, cfg) if cfg.views_path is not None else None
         store = SkyboxPanoramaStore(cfg.path, views=views, faces=cfg.skybox_faces)
     elif cfg.kind == "skybox_render":
-        store = SkyboxRenderStore(cfg.path, _render_connectivity(cfg), width=cfg.render_width,
+        store = SkyboxRenderStore(cfg.path, poses, width=cfg.render_width,
                                   height=cfg.render_height, vfov_deg=cfg.render_vfov, channel_order=cfg.channel_order,
                                   faces=cfg.skybox_faces, cache_viewpoints=cfg.render_cache_viewpoints,
                                   device=cfg.render_device)

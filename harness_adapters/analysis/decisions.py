@@ -191,9 +191,9 @@ def probe_checkpoint(checkpoint: str | Path, data_dir: str | Path, split: str, i
     import torch
 
     from harness_adapters.builtin.sap_builder import SapBuildConfig, build_sap, r2r_split_source
+    from harness_adapters.camera_poses import open_image_store
     from tagavlm_plugin.agent import TORCH_DTYPES
     from tagavlm_plugin.checkpoints import load_tagavlm
-    from tagavlm_plugin.image_stores import open_image_store
 
     if dtype not in TORCH_DTYPES:
         raise ValueError(f"dtype: {dtype!r} is not one of {list(TORCH_DTYPES)}")

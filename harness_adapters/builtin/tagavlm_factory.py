@@ -36,6 +36,8 @@ def agent_config_from_eval_config(eval_config: Any) -> Any:
 
 def build_tagavlm_agent(eval_config: Any, env: Any) -> NavAgent:
     """Factory for ``register_agent``: ``(eval_config, env) -> TagaVLMAgent`` (loads the checkpoint)."""
+    from harness_adapters.camera_poses import open_image_store
     from tagavlm_plugin.agent import TagaVLMAgent
 
-    return TagaVLMAgent.from_config(agent_config_from_eval_config(eval_config))
+    config = agent_config_from_eval_config(eval_config)
+    return TagaVLMAgent.from_config(config, image_store=open_image_store(config.image_store))

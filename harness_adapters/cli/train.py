@@ -116,8 +116,8 @@ def make_validation_callback(config, data_dir: Path | None):
                          "the folder with r2r/ and connectivity/")
     from harness_adapters.builtin.env import R2RBatchEnv
     from harness_adapters.builtin.runner import run_episodes
+    from harness_adapters.camera_poses import open_image_store
     from tagavlm_plugin.agent import TagaVLMAgent, TagaVLMAgentConfig
-    from tagavlm_plugin.image_stores import open_image_store
 
     env = R2RBatchEnv(Path(root), config.validation.split, batch_size=config.batch.per_device_batch_size)
     items = env.data[: config.validation.max_episodes]
@@ -148,6 +148,10 @@ def run_train_command(args: argparse.Namespace) -> int:
     try:
         config = load_config(TrainConfig, args.config, args.overrides)
         validate = make_validation_callback(config, args.data_dir)
+        # skybox_render renders with camera poses the plugin does not read: the harness opens that store
+        from harness_adapters.camera_poses import open_image_store
+
+        store = open_image_store(config.data.image_store) if config.data.image_store.kind == "skybox_render" else None
     except (ConfigError, ValueError, FileNotFoundError) as exc:
         print(f"tagavlm train: error: {exc}", file=sys.stderr)
         return 2
@@ -156,7 +160,7 @@ def run_train_command(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"tagavlm train: {exc}", file=sys.stderr)
         return 2
-    recipe = recipe_module.SapRecipe(config, validate=validate)
+    recipe = recipe_module.SapRecipe(config, validate=validate, image_store=store)
     try:
         recipe.setup()
         recipe.train()

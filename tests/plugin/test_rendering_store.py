@@ -7,7 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tagavlm_plugin.image_stores import ImageStoreConfig, SkyboxRenderStore, open_image_store
+from harness_adapters.camera_poses import ConnectivityPoses, open_image_store
+from tagavlm_plugin import image_stores
+from tagavlm_plugin.image_stores import ImageStoreConfig, SkyboxRenderStore
 from tagavlm_plugin.skybox_renderer import (
     SKYBOX_SUBDIR,
     Camera,
@@ -133,7 +135,14 @@ def test_missing_inputs_name_the_file(scans, monkeypatch) -> None:
     with pytest.raises(ValueError, match="image_store.connectivity"):
         open_image_store(ImageStoreConfig(kind="skybox_render", path=root))
     monkeypatch.setenv("TAGAVLM_DATA_DIR", str(conn.parent))
-    assert open_image_store(ImageStoreConfig(kind="skybox_render", path=root)).connectivity == conn
+    assert open_image_store(ImageStoreConfig(kind="skybox_render", path=root)).poses.folder == conn
+    with pytest.raises(ValueError, match="skybox_render' needs camera poses"):  # the plugin reads no harness file
+        image_stores.open_image_store(ImageStoreConfig(kind="skybox_render", path=root, connectivity=conn))
+    plugin_store = image_stores.open_image_store(
+        ImageStoreConfig(kind="skybox_render", path=root, render_width=WIDTH, render_height=HEIGHT),
+        poses=ConnectivityPoses(conn))
+    assert np.array_equal(np.asarray(plugin_store.view(SCAN, "vp_small", 4)),
+                          np.asarray(store.view(SCAN, "vp_small", 4)))
     with pytest.raises(ValueError, match="connectivity is only used"):
         ImageStoreConfig(kind="views", path=root, connectivity=conn)
 

@@ -90,11 +90,11 @@ def one_thread() -> contextlib.AbstractContextManager[None]:
     return torch_threads(1)
 
 
-def train_to_end(cfg: Any) -> None:
+def train_to_end(cfg: Any, image_store: Any = None) -> None:
     """Set up, train and clean up a ``SapRecipe`` for ``cfg`` (a ``TrainConfig``) on one thread."""
     from tagavlm_plugin.training.recipe import SapRecipe
 
-    recipe = SapRecipe(cfg)
+    recipe = SapRecipe(cfg, image_store=image_store)
     with one_thread():
         try:
             recipe.setup()

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from harness_adapters.camera_poses import open_image_store
 from sap_test_helpers import read_metrics, train_config_dict, train_to_end
 from tagavlm_plugin.config_utils import from_dict
 from tagavlm_plugin.training.config import TrainConfig
@@ -41,7 +42,7 @@ def test_training_renders_node_images_from_skyboxes(tmp_path, monkeypatch, sap_d
             "kind": "skybox_render", "path": str(skybox_scans), "connectivity": str(data_dir / "connectivity"),
             "render_width": 32, "render_height": 24}},
     ))
-    train_to_end(cfg)
+    train_to_end(cfg, image_store=open_image_store(cfg.data.image_store))  # the harness reads the camera poses
     steps = [row for row in read_metrics(run) if "loss" in row]
     assert len(steps) == STEPS and all(math.isfinite(row["loss"]) for row in steps)
     assert (run / FINAL_DIRNAME).is_dir()
