@@ -13,7 +13,8 @@ harness's result format).
 The loop owns the rules every harness shares:
 
 - the agent sees :class:`~tagavlm_plugin.agent_api.Observation` objects when it declares
-  ``typed_observations``, else the native dicts; either way without the privileged keys
+  ``typed_observations`` (or the harness's observations are not dicts), else the native dicts;
+  either way without the privileged keys
   (``gt_path``, ``distance``, ``path_id``) unless it declares ``requires_privileged``
   (:func:`~harness_adapters.observations.visible_observation`, the one filter);
 - every hop of a move must be an edge the agent has observed, a candidate of a viewpoint it stood
@@ -25,7 +26,7 @@ The loop owns the rules every harness shares:
 from __future__ import annotations
 
 import abc
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -125,7 +126,8 @@ def run_batch(harness: Harness, agent: NavAgent, max_decisions: int = MAX_DECISI
         observations = [harness.to_observation(ob, privileged) for ob in current]
         for i, ob in zip(active, observations):
             records[i].observe(ob)
-        shown = observations if typed else [visible_observation(ob, privileged) for ob in current]
+        shown = [typed_ob if typed or not isinstance(ob, Mapping) else visible_observation(ob, privileged)
+                 for typed_ob, ob in zip(observations, current)]
         indices = None if len(active) == len(episodes) else list(active)
         actions = agent.act_batch(shown, indices)
         if len(actions) != len(active):
