@@ -371,8 +371,11 @@ def test_cli_convert(tmp_path, capsys):
     assert "converted llava_qwen checkpoint" in capsys.readouterr().out
     model, _ = load_tagavlm(tmp_path / "out")
     assert model.dtype == torch.bfloat16
-    with pytest.raises(CheckpointError, match="no config.json"):  # a ValueError: `tagavlm` exits with 2
+    with pytest.raises(ConfigError, match="SRC: folder not found"):  # refused before the imports; exit 2
         run_convert_cli(["convert", str(tmp_path / "nowhere"), str(tmp_path / "x")])
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(CheckpointError, match="no config.json"):  # a folder that is not a checkpoint
+        run_convert_cli(["convert", str(tmp_path / "empty"), str(tmp_path / "y")])
 
 
 def test_unknown_layout_is_named(tmp_path):
