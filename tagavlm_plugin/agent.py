@@ -55,7 +55,8 @@ from .agent_api import Action, Episode, NavAgent, Observation, as_observation
 from .config_utils import AGENT_OPTIONS_SECTION, ConfigError, from_dict, read_agent_options
 from .constants import MAX_DECISIONS
 from .decoding import ConstrainedDecoder, DecodingContext, decoder_class, decoder_names
-from .image_stores import ImageStore, ImageStoreConfig, node_image, open_image_store
+from .errors import missing_path_message
+from .image_stores import STORE_PATH_FIELDS, ImageStore, ImageStoreConfig, node_image, open_image_store
 from .processing import TagaVLMProcessor
 from .prompt import (
     ANSWER_END,
@@ -69,6 +70,7 @@ from .prompt import (
     PromptConfig,
     build_prompt,
 )
+from .star_attention import STAR_CHOICES, resolve_star_attention
 from .topo_map import CandidateObs, TopoMap
 
 BudgetFallback = Literal["best_scored", "authors"]
@@ -189,6 +191,9 @@ class TagaVLMAgentConfig:
     checkpoint trained with STAR). A checkpoint built without STAR ignores distances anyway."""
     visual_cache: bool = True
     """Encode each distinct node image once per episode; False re-encodes every step (benchmarks)."""
+    attention: str = "auto"
+    """STAR attention kernel: ``auto`` (the fastest exact one measured: ``star_sdpa``, see
+    ``star_attention.resolve_star_attention``), ``star_sdpa``, ``star_flex`` or ``star_eager``."""
 
     def __post_init__(self) -> None:
         if self.compat not in PROFILES:
@@ -223,6 +228,8 @@ class TagaVLMAgentConfig:
             raise ConfigError(f"budget_fallback: 'best_scored' needs stop probabilities, which decode: "
                               f"{self.decode} does not compute (decoders that do: {scoring}); use "
                               f"budget_fallback: authors with decode: {self.decode}")
+        if self.attention not in STAR_CHOICES:
+            raise ConfigError(f"attention: {self.attention!r} is not one of {list(STAR_CHOICES)}")
         if self.dtype not in TORCH_DTYPES:
             raise ConfigError(f"dtype: {self.dtype!r} is not one of {list(TORCH_DTYPES)}")
         try:
@@ -354,14 +361,21 @@ class TagaVLMAgent(NavAgent):
         if config.checkpoint is None:
             raise ConfigError("checkpoint: a local checkpoint folder is required to build TagaVLM")
         if not Path(config.checkpoint).is_dir():
-            raise ConfigError(f"checkpoint: {config.checkpoint} is not a folder")
+            hint = f"a released checkpoint loads as it is or converted: `tagavlm convert SRC {config.checkpoint}`"
+            raise ConfigError(missing_path_message("checkpoint", config.checkpoint, "folder not found", hint))
         if config.tokenizer is not None and not Path(config.tokenizer).is_dir():
-            raise ConfigError(f"tokenizer: {config.tokenizer} is not a folder")
+            raise ConfigError(missing_path_message("tokenizer", config.tokenizer, "folder not found"))
+        for name in STORE_PATH_FIELDS:
+            path = getattr(config.image_store, name, None)
+            if path is not None and not Path(path).exists():
+                raise ConfigError(missing_path_message(f"image_store.{name}", path))
         from .checkpoints import load_tagavlm, load_tokenizer
 
         if image_store is None:
             image_store = open_image_store(config.image_store)  # fail on a bad path before loading weights
-        model, tokenizer = load_tagavlm(config.checkpoint, torch_dtype=TORCH_DTYPES[config.dtype], device=config.device)
+        kernel = resolve_star_attention(config.attention, config.device)
+        model, tokenizer = load_tagavlm(config.checkpoint, torch_dtype=TORCH_DTYPES[config.dtype], device=config.device,
+                                        star_attn_implementation=kernel)
         if config.tokenizer is not None:
             tokenizer = load_tokenizer(config.tokenizer)
         if tokenizer is None:

@@ -14,9 +14,12 @@ library (torch, numpy, PIL) without our code translating them stay bugs: they ne
 """
 from __future__ import annotations
 
+import contextlib
 import dis
+import errno
 import json
 import os
+from collections.abc import Iterator
 from pathlib import Path
 from types import TracebackType
 
@@ -51,6 +54,60 @@ def read_json_file(path: str | os.PathLike, what: str, error: type[Exception] = 
         return json.loads(text)
     except json.JSONDecodeError as exc:
         raise error(f"{path}: not valid JSON ({what}: {exc})") from None
+    except RecursionError:
+        raise error(f"{path}: JSON nested too deeply to read ({what}; no data file of this project nests "
+                    "more than a few levels)") from None
+
+
+def parse_json_line(line: str | bytes) -> object:
+    """One JSON record of a ``.jsonl`` file; ``ValueError`` for anything that is not one (invalid
+    JSON, or nested too deeply for the parser: a ``RecursionError`` there is a bad line, not a bug)."""
+    try:
+        return json.loads(line)
+    except RecursionError:
+        raise ValueError("JSON nested too deeply") from None
+
+
+class OutputWriteError(UserInputError):
+    """An output file could not be written (a full disk, a quota, a read-only mount); names the file."""
+
+
+def write_error(path: str | os.PathLike, exc: OSError) -> OutputWriteError:
+    """The one-line error for a failed write of ``path`` (``write()`` errors carry no file name)."""
+    reason = exc.strerror or str(exc).strip() or type(exc).__name__
+    full = exc.errno == errno.ENOSPC or os.strerror(errno.ENOSPC) in str(exc) or f"errno = {errno.ENOSPC}" in str(exc)
+    hint = "; free some space and run the same command again (it resumes)" if full else ""
+    return OutputWriteError(f"{path}: cannot write ({reason}){hint}")
+
+
+@contextlib.contextmanager
+def writing(path: str | os.PathLike, partial: str | os.PathLike | None = None) -> Iterator[None]:
+    """Turn an ``OSError`` while writing ``path`` into :func:`write_error`; ``partial`` (the temporary
+    file of an atomic write) is removed first, so nothing half-written is kept as if it were whole."""
+    try:
+        yield
+    except OSError as exc:
+        if partial is not None:
+            with contextlib.suppress(OSError):
+                Path(partial).unlink()
+        raise write_error(path, exc) from None
+
+
+def relative_path_note(path: str | os.PathLike) -> str:
+    """`` (relative paths resolve against the current directory /x/y)`` for a relative ``path``, else ``""``.
+
+    The rule for every path in a config or on the command line: a relative path is taken from the
+    directory the command runs in (not from the YAML's folder), so a not-found error on a relative
+    path says which directory that was.
+    """
+    if Path(path).is_absolute():
+        return ""
+    return f" (relative paths resolve against the current directory {Path.cwd()})"
+
+
+def missing_path_message(field: str, path: str | os.PathLike, what: str = "not found", hint: str = "") -> str:
+    """``{field}: {what}: {path}`` + the relative-path note + ``; {hint}``: the one line for a missing input."""
+    return f"{field}: {what}: {path}{relative_path_note(path)}" + (f"; {hint}" if hint else "")
 
 
 def _own_roots() -> tuple[Path, ...]:

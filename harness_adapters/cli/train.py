@@ -1,7 +1,7 @@
 """The ``tagavlm build-sap`` and ``tagavlm train`` subcommands (registered by ``harness_adapters.cli``).
 
-    tagavlm build-sap --data-dir ../shared/data --split train --output data/sap/r2r_train
-    tagavlm build-sap --data-dir ../shared/data --split train \\
+    tagavlm build-sap --data-dir $DATA --split train --output data/sap/r2r_train
+    tagavlm build-sap --data-dir $DATA --split train \\
         --aug data/hm3d/R2R_scalevln_aug.json --aug-connectivity data/hm3d/connectivity --output data/sap/stage1
     tagavlm train --config eval_configs/train_stage2_r2r.yaml [--set optim.lr=2e-5 ...]
     accelerate launch --config_file eval_configs/accelerate_fsdp.yaml -m harness_adapters.cli train --config ...
@@ -136,7 +136,7 @@ def make_validation_callback(config, data_dir: Path | None):
 
 
 def run_train_command(args: argparse.Namespace) -> int:
-    from harness_adapters.builtin.run_folder import open_run_folder
+    from harness_adapters.builtin.run_folder import is_main_process, open_run_folder
     from tagavlm_plugin.config_utils import ConfigError, load_config
     from tagavlm_plugin.training import recipe as recipe_module
     from tagavlm_plugin.training.config import TrainConfig
@@ -147,11 +147,6 @@ def run_train_command(args: argparse.Namespace) -> int:
 
     try:
         config = load_config(TrainConfig, args.config, args.overrides)
-        validate = make_validation_callback(config, args.data_dir)
-        # skybox_render renders with camera poses the plugin does not read: the harness opens that store
-        from harness_adapters.camera_poses import open_image_store
-
-        store = open_image_store(config.data.image_store) if config.data.image_store.kind == "skybox_render" else None
     except (ConfigError, ValueError, FileNotFoundError) as exc:
         print(f"tagavlm train: error: {exc}", file=sys.stderr)
         return 2
@@ -160,16 +155,33 @@ def run_train_command(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"tagavlm train: {exc}", file=sys.stderr)
         return 2
-    recipe = recipe_module.SapRecipe(config, validate=validate, image_store=store)
-    try:
-        recipe.setup()
-        recipe.train()
-    except ConfigError as exc:
-        print(f"tagavlm train: error: {exc}", file=sys.stderr)
-        return 2
+    finished, recipe = False, None
+    try:  # a start that fails leaves no lock file in a folder it created (nor the folder, when still empty)
+        try:
+            recipe_module.check_train_inputs(config)  # the field of a missing input, before any data is read
+            validate = make_validation_callback(config, args.data_dir)
+            # skybox_render renders with camera poses the plugin does not read: the harness opens that store
+            from harness_adapters.camera_poses import open_image_store
+
+            store = (open_image_store(config.data.image_store)
+                     if config.data.image_store.kind == "skybox_render" else None)
+        except (ConfigError, ValueError, FileNotFoundError) as exc:
+            print(f"tagavlm train: error: {exc}", file=sys.stderr)
+            return 2
+        recipe = recipe_module.SapRecipe(config, validate=validate, image_store=store)
+        try:
+            recipe.setup()
+            recipe.train()
+            finished = True
+        except ConfigError as exc:
+            print(f"tagavlm train: error: {exc}", file=sys.stderr)
+            return 2
     finally:
-        recipe.cleanup()
-        folder.close()
+        if recipe is not None:
+            recipe.cleanup()
+        folder.close(keep=finished)
+    if is_main_process():
+        print(f"wrote {Path(config.checkpoint.output_dir) / recipe_module.FINAL_DIRNAME}", flush=True)
     return 0
 
 
