@@ -64,7 +64,9 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
-from .constants import HORIZON_ROW, NUM_VIEWS, VIEW_STEP_RAD, VIEWS_PER_ROW
+from .constants import NUM_VIEWS
+from .geometry import view_angles
+from .image_files import open_rgb
 
 NUM_FACES = 6
 """Faces of a cube map."""
@@ -114,12 +116,8 @@ class Camera:
             raise ValueError(f"camera vfov must be in (0, pi) radians, got {self.vfov}")
 
 
-def discrete_view_angles(view_index: int) -> tuple[float, float]:
-    """``(heading, elevation)`` of discrete view ``view_index`` = ``12·row + step`` (radians)."""
-    if not 0 <= int(view_index) < NUM_VIEWS:
-        raise ValueError(f"view_index must be in [0, {NUM_VIEWS}), got {view_index}")
-    row, step = divmod(int(view_index), VIEWS_PER_ROW)
-    return step * VIEW_STEP_RAD, (row - HORIZON_ROW) * VIEW_STEP_RAD
+discrete_view_angles = view_angles
+"""``(heading, elevation)`` of discrete view ``view_index`` (:func:`tagavlm_plugin.geometry.view_angles`)."""
 
 
 def pose_rotation(pose: Sequence[float] | np.ndarray) -> np.ndarray:
@@ -514,11 +512,9 @@ def sami_face_paths(root: str | os.PathLike, scan: str, viewpoint: str) -> list[
 
 
 def _read_rgb(path: Path) -> np.ndarray:
-    """A skybox file as RGB; missing or undecodable files raise errors naming them (``image_stores.open_rgb``)."""
+    """A skybox file as RGB; missing or undecodable files raise errors naming them (``image_files.open_rgb``)."""
     if not path.is_file():
         raise FileNotFoundError(f"skybox image not found: {path}")
-    from .image_stores import open_rgb  # image_stores imports this module lazily; no cycle at import time
-
     return np.asarray(open_rgb(path))
 
 
