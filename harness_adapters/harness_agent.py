@@ -298,6 +298,6 @@ def build_tagavlm_from_args(args: Any) -> NavAgent:
     from .camera_poses import open_image_store
 
     config = load_agent_config(path, list(getattr(args, TAGAVLM_OVERRIDES_ARG, None) or []))
-    return TagaVLMAgent.from_config(config, image_store=open_image_store(config.image_store))
+    return TagaVLMAgent.from_config(config, store_opener=open_image_store)
 
 

@@ -47,7 +47,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Sequence
+from typing import Any, Callable, Literal, Sequence
 
 import torch
 
@@ -354,10 +354,12 @@ class TagaVLMAgent(NavAgent):
         return sorted(suppressed)
 
     @classmethod
-    def from_config(cls, config: TagaVLMAgentConfig, image_store: ImageStore | None = None) -> "TagaVLMAgent":
+    def from_config(cls, config: TagaVLMAgentConfig, image_store: ImageStore | None = None,
+                    store_opener: Callable[[ImageStoreConfig], ImageStore] | None = None) -> "TagaVLMAgent":
         """Load the checkpoint (any layout ``checkpoints.load_tagavlm`` reads; local files only), its
-        tokenizer (or ``config.tokenizer``), and open the image store unless ``image_store`` is given
-        (harness adapters pass one: ``skybox_render`` needs the camera poses they read)."""
+        tokenizer (or ``config.tokenizer``), and open the image store unless ``image_store`` is given.
+        Every input path is checked first, then the store is opened with ``store_opener`` (harness
+        adapters pass theirs: ``skybox_render`` needs the camera poses they read), then weights load."""
         if config.checkpoint is None:
             raise ConfigError("checkpoint: a local checkpoint folder is required to build TagaVLM")
         if not Path(config.checkpoint).is_dir():
@@ -371,8 +373,8 @@ class TagaVLMAgent(NavAgent):
                 raise ConfigError(missing_path_message(f"image_store.{name}", path))
         from .checkpoints import load_tagavlm, load_tokenizer
 
-        if image_store is None:
-            image_store = open_image_store(config.image_store)  # fail on a bad path before loading weights
+        if image_store is None:  # fail on a bad store before loading weights
+            image_store = (store_opener or open_image_store)(config.image_store)
         kernel = resolve_star_attention(config.attention, config.device)
         model, tokenizer = load_tagavlm(config.checkpoint, torch_dtype=TORCH_DTYPES[config.dtype], device=config.device,
                                         star_attn_implementation=kernel)

@@ -117,7 +117,7 @@ def episode_metrics(distances: Distances, trajectory: Sequence[Sequence[str]], g
     }
 
 
-def _means(per_episode: Sequence[Mapping[str, float]]):
+def means(per_episode: Sequence[Mapping[str, float]]):
     """``mean(key)`` over the episodes (refuses an empty list: a mean of nothing is no result)."""
     if not per_episode:
         raise ValueError("no episodes to aggregate")
@@ -126,7 +126,7 @@ def _means(per_episode: Sequence[Mapping[str, float]]):
 
 def aggregate(per_episode: Sequence[Mapping[str, float]]) -> dict[str, float]:
     """DUET's averaged ``eval_metrics`` dict (``sr``, ``spl``, ... x100) over per-episode scores."""
-    mean = _means(per_episode)
+    mean = means(per_episode)
     return {
         "action_steps": mean("action_steps"),
         "steps": mean("trajectory_steps"),
@@ -183,7 +183,7 @@ def official_episode_metrics(distances: Distances, is_edge, triples: Sequence[Se
 
 def aggregate_official(per_episode: Sequence[Mapping[str, float]]) -> dict[str, float]:
     """The official script's summary (fractions, its key names)."""
-    mean = _means(per_episode)
+    mean = means(per_episode)
     return {
         "length": mean("trajectory_lengths"),
         "nav_error": mean("nav_error"),

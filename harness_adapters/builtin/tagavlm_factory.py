@@ -40,4 +40,4 @@ def build_tagavlm_agent(eval_config: Any, env: Any) -> NavAgent:
     from tagavlm_plugin.agent import TagaVLMAgent
 
     config = agent_config_from_eval_config(eval_config)
-    return TagaVLMAgent.from_config(config, image_store=open_image_store(config.image_store))
+    return TagaVLMAgent.from_config(config, store_opener=open_image_store)

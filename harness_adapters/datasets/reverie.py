@@ -33,7 +33,7 @@ from tagavlm_plugin.errors import read_json_file
 
 from ..builtin.connectivity import Connectivity, is_safe_id
 from ..builtin.episodes import MAX_PROBLEMS_SHOWN, AnnotationError, check_episodes, item_problems
-from ..builtin.metrics import PERCENT, SPL_LENGTH_FLOOR_M, Distances
+from ..builtin.metrics import PERCENT, SPL_LENGTH_FLOOR_M, Distances, means
 from ..builtin.submission import SubmissionError, validate_submission
 
 REVERIE_DIRNAME = "reverie"
@@ -302,12 +302,7 @@ def episode_metrics(distances: Distances, trajectory: Sequence[Sequence[str]], g
 
 def aggregate(per_episode: Sequence[Mapping[str, float]]) -> dict[str, float]:
     """DUET's REVERIE ``eval_metrics`` averages (rates x100), keys in its order."""
-    if not per_episode:
-        raise ValueError("no episodes to aggregate")
-
-    def mean(key: str) -> float:
-        return float(sum(m[key] for m in per_episode) / len(per_episode))
-
+    mean = means(per_episode)  # numpy's mean, as DUET averages
     return {
         "action_steps": mean("action_steps"),
         "steps": mean("trajectory_steps"),
