@@ -42,7 +42,7 @@ from tagavlm_plugin.config_utils import ConfigError, load_config, to_dict
 from tagavlm_plugin.constants import MAX_DECISIONS
 from tagavlm_plugin.errors import parse_json_line, writing
 
-from .run_folder import check_output_path, open_run_folder
+from .run_folder import check_output_path, open_run_folder, write_bytes_atomic, write_json_atomic
 
 DATA_DIR_ENV = "TAGAVLM_DATA_DIR"
 RUN_FILE = "run.json"
@@ -147,10 +147,6 @@ def resolve_data_dir(data_dir: str | os.PathLike | None, field: str = "data_dir"
         if not (data_dir / sub).is_dir():
             raise ConfigError(f"{field}: {data_dir / sub} not found (expected a folder with r2r/ and connectivity/)")
     return data_dir
-
-
-def _write_json_atomic(path: Path, data: Any) -> None:
-    _write_bytes_atomic(path, (json.dumps(data, indent=2) + "\n").encode("utf-8"))
 
 
 def _sha256_file(path: Path) -> str:
@@ -384,21 +380,13 @@ def read_results_file(path: Path, known_ids: set[str] | None = None,
         out.rejected = len(bad)
     repaired = b"".join(line + b"\n" for line in good)
     if repaired != raw:
-        _write_bytes_atomic(path, repaired)
+        write_bytes_atomic(path, repaired)
     return out
 
 
 def read_results(path: Path, known_ids: set[str] | None = None) -> dict[str, dict]:
     """The records of :func:`read_results_file` (the file repaired the same way)."""
     return read_results_file(path, known_ids).done
-
-
-def _write_bytes_atomic(path: Path, data: bytes) -> None:
-    """``path`` replaced by ``data`` whole, or left as it was (a full disk: one line naming it)."""
-    tmp = path.with_name(path.name + ".tmp")
-    with writing(path, partial=tmp):
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
 
 
 def _summary_table(metrics: dict[str, Any]) -> str:
@@ -573,7 +561,7 @@ def _fold_rank_files(prep: _Prepared, required: tuple[str, ...]) -> dict[str, di
               f"{results_path.with_name(REJECTED_FILE)}; their episodes are rerun", file=sys.stderr)
     if leftovers:
         ordered = [done[item["instr_id"]] for item in prep.items if item["instr_id"] in done]
-        _write_bytes_atomic(results_path, _results_text(ordered).encode("utf-8"))
+        write_bytes_atomic(results_path, _results_text(ordered).encode("utf-8"))
         for path in leftovers:
             path.unlink()
     return done
@@ -646,7 +634,7 @@ def _run_evaluation(cfg: EvalConfig, stream: Any, ctx: Any) -> EvalOutcome:
             record["fingerprint"] = prep.fingerprint
             if fidelity is not None:
                 record["fidelity"] = fidelity
-            _write_json_atomic(prep.output / RUN_FILE, record)
+            write_json_atomic(prep.output / RUN_FILE, record)
             return folded
 
         done = ctx.step(start)
@@ -681,7 +669,7 @@ def _run_evaluation(cfg: EvalConfig, stream: Any, ctx: Any) -> EvalOutcome:
         ordered = [done[item["instr_id"]] for item in prep.items]
         canonical = _results_text(ordered).encode("utf-8")
         if not results_path.is_file() or results_path.read_bytes() != canonical:  # split order, whatever happened
-            _write_bytes_atomic(results_path, canonical)
+            write_bytes_atomic(results_path, canonical)
         for path in _rank_files(prep.output):
             path.unlink()
         submission_path = write_submission(prep.output / SUBMISSION_FILE.format(split=cfg.split),
@@ -693,7 +681,7 @@ def _run_evaluation(cfg: EvalConfig, stream: Any, ctx: Any) -> EvalOutcome:
             metrics["official"] = aggregate_official([r["official"] for r in ordered])
         if fidelity is not None:
             metrics["fidelity"] = fidelity
-        _write_json_atomic(prep.output / METRICS_FILE, metrics)
+        write_json_atomic(prep.output / METRICS_FILE, metrics)
     finally:
         folder.release()
     print(_summary_table(metrics), file=stream)

@@ -28,18 +28,26 @@ from pathlib import Path
 from typing import Any
 
 from tagavlm_plugin.config_utils import ConfigError
+from tagavlm_plugin.errors import writing
 
 LOCK_FILENAME = ".tagavlm.lock"
 RANK_ENV = "RANK"
 """Global rank set by ``torchrun`` / ``accelerate launch``; absent in a single process."""
 
 
-def write_json_atomic(path: Path, data: Any) -> None:
-    """Write ``data`` as indented JSON (+ newline) through a temporary file and a rename, so a
-    killed run leaves the old file or the new one, never half of one."""
+def write_bytes_atomic(path: Path, data: bytes) -> None:
+    """``path`` replaced by ``data`` whole through a temporary file and a rename, or left as it was:
+    a killed run leaves the old file or the new one, never half of one, and a failed write (a full
+    disk) is one ``OutputWriteError`` naming ``path``, the temporary file removed."""
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
+    with writing(path, partial=tmp):
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+
+
+def write_json_atomic(path: Path, data: Any, sort_keys: bool = False) -> None:
+    """:func:`write_bytes_atomic` of ``data`` as indented JSON plus a newline."""
+    write_bytes_atomic(path, (json.dumps(data, indent=2, sort_keys=sort_keys) + "\n").encode("utf-8"))
 
 
 class RunFolderError(ConfigError):

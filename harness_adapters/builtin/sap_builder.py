@@ -44,7 +44,7 @@ from tagavlm_plugin.training.samples import (
 from .candidates import make_candidates
 from .connectivity import CONNECTIVITY_DIRNAME, CONNECTIVITY_SUFFIX, Connectivity
 from .episodes import check_episodes, load_episodes_file, snap_heading, split_file
-from .run_folder import open_run_folder
+from .run_folder import open_run_folder, write_json_atomic
 
 STATUS_IN_PROGRESS = "in_progress"
 STATUS_COMPLETE = "complete"
@@ -246,12 +246,6 @@ def replay_episode(episode: dict, graph, source_name: str, decimals: int = DISTA
 
 
 # --------------------------------------------------------------------------- the build
-def _write_json_atomic(path: Path, data: dict) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
-
-
 def _manifest(config: SapBuildConfig, sources_meta: list[dict], report: SapBuildReport | None) -> dict:
     manifest = {
         "format": SAP_FORMAT,
@@ -356,7 +350,7 @@ def _build_into(config: SapBuildConfig, out: Path, loaded: list[tuple[tuple[list
                 )
     elif samples_path.exists():
         raise ValueError(f"{samples_path} exists without {MANIFEST_FILENAME}; use a fresh --output folder")
-    _write_json_atomic(manifest_path, fresh)
+    write_json_atomic(manifest_path, fresh, sort_keys=True)
 
     report = SapBuildReport(per_source={s.name: 0 for s in config.sources})
     kept = _truncate_to_complete(samples_path, ((ep["instr_id"], len(ep["path"])) for ep, _, _ in work))
@@ -382,6 +376,6 @@ def _build_into(config: SapBuildConfig, out: Path, loaded: list[tuple[tuple[list
             report.max_nodes = max(report.max_nodes, max(len(s.node_order) for s in samples))
             if progress is not None:
                 progress(i + 1, len(work))
-    _write_json_atomic(manifest_path, _manifest(config, sources_meta, report))
+    write_json_atomic(manifest_path, _manifest(config, sources_meta, report), sort_keys=True)
     report.seconds = time.perf_counter() - t0
     return report

@@ -32,10 +32,10 @@ from pathlib import Path
 import networkx as nx
 
 from tagavlm_plugin.config_utils import ConfigError
-from tagavlm_plugin.errors import writing
 
 from ..builtin.connectivity import Connectivity
 from ..builtin.episodes import AnnotationError, load_episodes_file, split_file
+from ..builtin.run_folder import write_bytes_atomic
 
 JOIN_DISTANCE_M = 3.0
 """Largest end-to-start geodesic distance (metres) at which two R2R paths are joined."""
@@ -169,9 +169,5 @@ def write_r4r(items: list[dict], output: Path) -> None:
     A failed write (a full disk) removes the temp file and raises ``errors.OutputWriteError`` naming
     ``output``: no torn file is ever left where an R4R file is expected.
     """
-    tmp = output.with_name(output.name + ".tmp")
-    with writing(output, partial=tmp):
-        output.parent.mkdir(parents=True, exist_ok=True)
-        with open(tmp, "w", encoding="utf-8") as handle:
-            json.dump(items, handle, indent=2, sort_keys=True, separators=(",", ": "))
-        os.replace(tmp, output)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    write_bytes_atomic(output, json.dumps(items, indent=2, sort_keys=True, separators=(",", ": ")).encode("utf-8"))

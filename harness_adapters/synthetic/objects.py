@@ -27,6 +27,7 @@ import numpy as np
 
 from tagavlm_plugin.constants import NUM_VIEWS
 
+from ..builtin.run_folder import write_json_atomic
 from ..datasets.reverie import BBOXES_FILE, REVERIE_DIRNAME, REVERIE_FILE, VIEW_HEIGHT, VIEW_WIDTH
 from .layout import House
 from .render import build_scene, view_landmark_ids
@@ -109,12 +110,6 @@ def reverie_items(house: House, boxes: dict[str, dict], r2r_items: list[dict], s
     return items
 
 
-def _write_json(path: Path, data: object) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
-
-
 def generate_reverie(out_dir: str | os.PathLike, cfg: WorldConfig) -> dict[str, int]:
     """Write ``reverie/`` for the world ``cfg`` wrote in ``out_dir``; returns the items per split."""
     root = Path(out_dir)
@@ -130,7 +125,7 @@ def generate_reverie(out_dir: str | os.PathLike, cfg: WorldConfig) -> dict[str, 
             items[split] += reverie_items(house, found, mine, cfg.seed)
     folder = root / REVERIE_DIRNAME
     folder.mkdir(parents=True, exist_ok=True)
-    _write_json(folder / BBOXES_FILE, boxes)
+    write_json_atomic(folder / BBOXES_FILE, boxes)
     for split in SPLITS:
-        _write_json(folder / REVERIE_FILE.format(split=split), items[split])
+        write_json_atomic(folder / REVERIE_FILE.format(split=split), items[split])
     return {split: len(items[split]) for split in SPLITS}

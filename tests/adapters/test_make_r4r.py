@@ -5,13 +5,13 @@ import errno
 import heapq
 import json
 import math
+from pathlib import Path
 
 import pytest
 
 from harness_adapters.builtin.connectivity import Connectivity
 from harness_adapters.builtin.episodes import load_episodes_file
 from harness_adapters.cli import main
-from harness_adapters.datasets import r4r
 from harness_adapters.datasets.r4r import JOIN_DISTANCE_M, make_r4r
 from tests.adapters.builtin_world import GRID_SPACING_M, write_world
 
@@ -175,10 +175,13 @@ def test_full_disk_leaves_no_file(tmp_path, capsys, monkeypatch):
     root = write_world(tmp_path / "data")
     out = tmp_path / "r4r.json"
 
-    def full_disk(*args, **kwargs):
+    real_write_bytes = Path.write_bytes
+
+    def full_disk(self, data):  # half the file lands, then the disk is full
+        real_write_bytes(self, data[:len(data) // 2])
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(r4r.json, "dump", full_disk)
+    monkeypatch.setattr(Path, "write_bytes", full_disk)
     code, err = _run(["--data-dir", str(root), "--split", "val_tiny", "--output", str(out)], capsys)
     assert code == 2 and err.count("\n") == 1 and "No space left" in err and str(out) in err
     assert list(tmp_path.glob("r4r.json*")) == []
