@@ -27,9 +27,10 @@ import abc
 from dataclasses import dataclass, field
 from typing import Any, Callable, ClassVar, Sequence
 
-PRIVILEGED_KEYS = ("gt_path", "distance", "path_id")
+PRIVILEGED_KEYS = ("gt_path", "distance", "path_id", "gt_end_vps", "gt_obj_id")
 """Keys of a harness's native observation that an evaluation-mode agent must never read (``path_id``
-leaks episode identity); the harness loop removes them. :class:`Observation` holds none of them."""
+leaks episode identity; ``gt_end_vps`` / ``gt_obj_id`` are REVERIE's goal viewpoints and target
+object); the harness loop removes them. :class:`Observation` holds none of them."""
 
 
 @dataclass(frozen=True)
@@ -61,6 +62,25 @@ class CandidateView:
 
 
 @dataclass(frozen=True)
+class ObjectView:
+    """An object visible from the current viewpoint (REVERIE's remote grounding).
+
+    ``sightings`` are ``(view_index, (x, y, w, h))`` pairs: every discrete view that shows the object
+    and its box there, in pixels of a 640 x 480 view (REVERIE's ``BBoxes.json`` convention; a store
+    holding another view size scales them).
+    """
+
+    obj_id: str
+    sightings: tuple[tuple[int, tuple[float, float, float, float]], ...]
+
+    def largest(self) -> tuple[int, tuple[float, float, float, float]]:
+        """The sighting with the largest box (the first such on ties): the view the object is shown by."""
+        if not self.sightings:
+            raise ValueError(f"object {self.obj_id} has no sighting")
+        return max(self.sightings, key=lambda s: s[1][2] * s[1][3])
+
+
+@dataclass(frozen=True)
 class Observation:
     """What an agent sees at one decision. Fields a harness does not provide are ``None``."""
 
@@ -81,7 +101,13 @@ class Observation:
     ground_truth_path: tuple[str, ...] | None = None
     """Privileged: the episode's ground-truth path (only for ``requires_privileged`` agents)."""
     goal_distance: float | None = None
-    """Privileged: geodesic metres to the goal."""
+    """Privileged: geodesic metres to the goal (REVERIE: to the nearest goal viewpoint)."""
+    objects: tuple[ObjectView, ...] | None = None
+    """Objects visible from ``viewpoint`` (grounding tasks such as REVERIE; ``None`` elsewhere)."""
+    goal_viewpoints: tuple[str, ...] | None = None
+    """Privileged (REVERIE): the viewpoints from which the target object is visible."""
+    target_object: str | None = None
+    """Privileged (REVERIE): the target object's id."""
 
     def candidate_viewpoints(self) -> list[str]:
         """The neighbours' viewpoint ids in order (empty when the harness gives none)."""
@@ -155,6 +181,8 @@ class NavAgent(abc.ABC):
     requires_privileged: ClassVar[bool] = False
     typed_observations: ClassVar[bool] = False
     """True: ``act_batch`` receives :class:`Observation` objects; False: the harness's native ones."""
+    grounds_objects: ClassVar[bool] = False
+    """True: the agent names an object when an episode of a grounding task ends (:meth:`ground_batch`)."""
 
     @abc.abstractmethod
     def reset_batch(self, episodes: Sequence[Episode]) -> None:
@@ -163,6 +191,14 @@ class NavAgent(abc.ABC):
     @abc.abstractmethod
     def act_batch(self, observations: Sequence[Any], indices: Sequence[int] | None = None) -> list[Action]:
         """One decision for each observation (``indices`` maps them onto the reset episodes)."""
+
+    def ground_batch(self, observations: Sequence[Observation], indices: Sequence[int] | None = None
+                     ) -> list[str | None]:
+        """At the end of episodes of a grounding task (REVERIE): the predicted object id for each final
+        observation (its ``objects`` are the candidates), ``None`` for no prediction. The harness loop
+        calls it once per episode that ended, stop or budget, when the harness provides objects and
+        :attr:`grounds_objects` is True; the default predicts nothing."""
+        return [None for _ in observations]
 
     def reset(self, episode: Episode) -> None:
         self.reset_batch([episode])

@@ -26,8 +26,10 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import networkx as nx
 
@@ -35,7 +37,11 @@ from tagavlm_plugin.config_utils import ConfigError
 
 from ..builtin.connectivity import Connectivity
 from ..builtin.episodes import AnnotationError, load_episodes_file, split_file
+from ..builtin.metrics import aggregate
 from ..builtin.run_folder import write_bytes_atomic
+from ..builtin.submission import validate_submission
+from .base import Dataset, register_dataset
+from .r2r import R2R_COLUMNS, duet_scores
 
 JOIN_DISTANCE_M = 3.0
 """Largest end-to-start geodesic distance (metres) at which two R2R paths are joined."""
@@ -171,3 +177,55 @@ def write_r4r(items: list[dict], output: Path) -> None:
     """
     output.parent.mkdir(parents=True, exist_ok=True)
     write_bytes_atomic(output, json.dumps(items, indent=2, sort_keys=True, separators=(",", ": ")).encode("utf-8"))
+
+
+R4R_DIRNAME = "r4r"
+R4R_ENC_FILE = "R4R_{split}_enc.json"
+
+
+class R4R(Dataset):
+    """R4R as DUET runs it (``main_nav.py --dataset r4r``): ``{data_dir}/r4r/R4R_{split}.json`` (or
+    DUET's ``_enc`` variant; made by ``tagavlm make-r4r``), read as R2R-format items (``instr_id =
+    "{path_id}_{k}"``), scored by DUET's ``_eval_item`` (SR, SPL, NE, OSR, TL, nDTW, SDTW, CLS at 3 m:
+    the metrics R4R is read by); the submission has R2R's format."""
+
+    name = "r4r"
+    data_subdir = R4R_DIRNAME
+    gt_record_keys = ("metrics",)
+    summary_columns = R2R_COLUMNS
+
+    def available_splits(self, data_dir: Path) -> list[str]:
+        folder = Path(data_dir) / R4R_DIRNAME
+        names = set()
+        for path in folder.glob("R4R_*.json") if folder.is_dir() else ():
+            stem = path.name[len("R4R_"):-len(".json")]
+            names.add(stem[:-len("_enc")] if stem.endswith("_enc") else stem)
+        return sorted(names)
+
+    def annotation_file(self, data_dir: Path, split: str) -> Path:
+        folder = Path(data_dir) / R4R_DIRNAME
+        for pattern in (R4R_ENC_FILE, R4R_FILE):
+            path = folder / pattern.format(split=split)
+            if path.is_file():
+                return path
+        known = self.available_splits(data_dir)
+        raise ValueError(f"unknown R4R split {split!r}: no {folder / R4R_FILE.format(split=split)}"
+                         + (f" (available: {', '.join(known)})" if known else
+                            f"; make it with: tagavlm make-r4r --split {split} --output "
+                            f"{folder / R4R_FILE.format(split=split)}"))
+
+    def load(self, data_dir: Path, split: str, connectivity: Any, allow_non_walk_gt: bool = False) -> list[dict]:
+        return load_episodes_file(self.annotation_file(data_dir, split), connectivity, allow_non_walk_gt)
+
+    def score(self, env: Any, item: Mapping, record: Mapping) -> dict:
+        return {"metrics": duet_scores(env, item, record)}
+
+    def aggregate(self, records: Sequence[Mapping]) -> dict:
+        return aggregate([r["metrics"] for r in records])
+
+    def validate_submission(self, entries: object, items: Sequence[dict], connectivity: Any,
+                            require_all: bool = True) -> None:
+        validate_submission(entries, items, connectivity, require_all=require_all)
+
+
+R4R_DATASET = register_dataset(R4R())

@@ -27,6 +27,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from tagavlm_plugin.constants import NUM_VIEWS
 from tagavlm_plugin.errors import read_json_file
@@ -35,6 +36,7 @@ from ..builtin.connectivity import Connectivity, is_safe_id
 from ..builtin.episodes import MAX_PROBLEMS_SHOWN, AnnotationError, check_episodes, item_problems
 from ..builtin.metrics import PERCENT, SPL_LENGTH_FLOOR_M, Distances, means
 from ..builtin.submission import SubmissionError, validate_submission
+from .base import Dataset, register_dataset
 
 REVERIE_DIRNAME = "reverie"
 REVERIE_FILE = "REVERIE_{split}.json"
@@ -330,3 +332,72 @@ def validate_submission_entries(data: object, episodes: Sequence[dict], connecti
         if isinstance(pred, bool) or not isinstance(pred, int) or pred < NO_OBJECT:
             raise SubmissionError(f"entry {n} (instr_id {entry['instr_id']}): 'predObjId' must be an object id "
                                   f"(an integer, {NO_OBJECT} for none), got {pred!r:.40}")
+
+
+class Reverie(Dataset):
+    """REVERIE as DUET runs it (``reverie/main_nav_obj.py``): ``{data_dir}/reverie/REVERIE_{split}.json``
+    and ``BBoxes.json``; success = stop at a viewpoint that sees the target, RGS = the predicted object is
+    the target (:func:`episode_metrics`); records carry ``pred_obj_id`` (``None``: no prediction, e.g. a
+    stop where no object is visible) and the submission ``predObjId``."""
+
+    name = "reverie"
+    data_subdir = REVERIE_DIRNAME
+    gt_record_keys = ("metrics",)
+    grounding = True
+    summary_columns = (("TL", "lengths"), ("OSR", "oracle_sr"), ("SR", "sr"), ("SPL", "spl"), ("RGS", "rgs"),
+                       ("RGSPL", "rgspl"), ("steps", "action_steps"))
+
+    def __init__(self) -> None:
+        self._boxes: dict[tuple[str, int, int], ObjectBoxes] = {}
+
+    def available_splits(self, data_dir: Path) -> list[str]:
+        folder = reverie_dir(data_dir)
+        return sorted(p.name[len("REVERIE_"):-len(".json")] for p in folder.glob("REVERIE_*.json")) \
+            if folder.is_dir() else []
+
+    def annotation_file(self, data_dir: Path, split: str) -> Path:
+        return split_file(data_dir, split)
+
+    def boxes_file(self, data_dir: Path) -> Path:
+        return reverie_dir(data_dir) / BBOXES_FILE
+
+    def data_files(self, data_dir: Path, split: str) -> list[Path]:
+        return [self.annotation_file(data_dir, split), self.boxes_file(data_dir)]
+
+    def object_boxes(self, data_dir: Path) -> ObjectBoxes:
+        """``BBoxes.json`` of ``data_dir``, read once per file version (validated whole)."""
+        path = self.boxes_file(data_dir)
+        try:
+            stat = path.stat()
+        except OSError:
+            return load_object_boxes(path)  # raises the one-line "not found" naming the file
+        key = (str(path.resolve()), stat.st_mtime_ns, stat.st_size)
+        if key not in self._boxes:
+            self._boxes = {key: load_object_boxes(path)}
+        return self._boxes[key]
+
+    def load(self, data_dir: Path, split: str, connectivity: Any, allow_non_walk_gt: bool = False) -> list[dict]:
+        return load_reverie_episodes(self.annotation_file(data_dir, split), connectivity, self.object_boxes(data_dir))
+
+    def has_gt(self, item: Mapping) -> bool:
+        return "obj_id" in item
+
+    def score(self, env: Any, item: Mapping, record: Mapping) -> dict:
+        pred = record.get("pred_obj_id")
+        if pred is not None and not isinstance(pred, str):
+            raise ValueError(f"'pred_obj_id' must be an object id string or null, got {pred!r:.40}")
+        return {"metrics": episode_metrics(env.shortest_distances[item["scan"]], record["trajectory"], item["path"],
+                                           item["goal_viewpoints"], pred, item["obj_id"])}
+
+    def aggregate(self, records: Sequence[Mapping]) -> dict:
+        return aggregate([r["metrics"] for r in records])
+
+    def submission_entry(self, record: Mapping) -> dict:
+        return submission_entry(record["instr_id"], record["submission"], record.get("pred_obj_id"))
+
+    def validate_submission(self, entries: object, items: Sequence[dict], connectivity: Any,
+                            require_all: bool = True) -> None:
+        validate_submission_entries(entries, items, connectivity, require_all=require_all)
+
+
+REVERIE_DATASET = register_dataset(Reverie())
