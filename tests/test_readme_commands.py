@@ -195,8 +195,8 @@ def config_inputs(args: argparse.Namespace) -> list[str]:
     and folders it names as inputs; raises what the command would raise for a bad config."""
     paths: list[object] = []
     if args.command == "eval":
-        from harness_adapters.builtin.evaluate import config_from_args
         from harness_adapters.builtin.tagavlm_factory import AGENT_NAME, agent_config_from_eval_config
+        from harness_adapters.cli.eval import config_from_args
 
         cfg = config_from_args(args)
         if cfg.agent == AGENT_NAME:

@@ -1,14 +1,18 @@
-"""``tagavlm eval``: run an agent on an R2R split in the built-in harness, resumably.
+"""``tagavlm eval``: run an agent on a split of a dataset (R2R, R4R, REVERIE) in the built-in harness, resumably.
 
     tagavlm eval --config eval_configs/baseline_shortest_val_unseen.yaml
     tagavlm eval --agent random --split val_unseen --data-dir $DATA --output runs/random
+    tagavlm eval --dataset reverie --agent shortest --set agent_options.oracle_object=true
+
+The dataset (``--dataset``, :mod:`harness_adapters.datasets`; default ``r2r``) gives the episodes,
+the per-episode scores, their averages, the summary and the submission; the rest is shared.
 
 The output folder holds ``run.json`` (the resolved config), ``results.jsonl`` (one line per
 finished episode, appended and flushed as it finishes: ``instr_id``, ``trajectory``, the
-submission triples and the episode's metrics), ``metrics.json`` (DUET's keys, rates x100, plus
-``official``) and ``submit_{split}.json``. Rerunning into the same folder skips the finished
-episodes; a line cut short by a kill is dropped and its episode rerun, and a corrupt line elsewhere
-is moved to ``results.rejected.jsonl`` and its episode rerun. When the run's episode set is
+submission triples and the episode's metrics), ``metrics.json`` (the dataset's averages: on R2R
+DUET's keys, rates x100, plus ``official``) and ``submit_{split}.json``. Rerunning into the same
+folder skips the finished episodes; a line cut short by a kill is dropped and its episode rerun, and
+a corrupt line elsewhere is moved to ``results.rejected.jsonl`` and its episode rerun. When the run's episode set is
 complete, ``results.jsonl`` is left in split order, so its bytes do not depend on interruptions.
 
 Run integrity: the folder is locked for the whole run (:mod:`.run_folder`: a second process is
@@ -28,17 +32,17 @@ processes resumes with any number (the rank files of a killed run are folded in 
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import hashlib
 import json
 import os
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tagavlm_plugin.config_utils import ConfigError, load_config, to_dict
+from tagavlm_plugin.config_utils import ConfigError, to_dict
 from tagavlm_plugin.constants import MAX_DECISIONS
 from tagavlm_plugin.errors import parse_json_line, writing
 
@@ -56,8 +60,10 @@ RANK_HEADER_KEY = "rank_file_of_run"
 METRICS_FILE = "metrics.json"
 SUBMISSION_FILE = "submit_{split}.json"
 DEFAULT_OUTPUT_ROOT = Path("runs")
-IDENTITY_FIELDS = ("agent", "split", "seed", "max_decisions", "agent_options", "fingerprint")
+IDENTITY_FIELDS = ("dataset", "agent", "split", "seed", "max_decisions", "agent_options", "fingerprint")
 """Fields of ``run.json`` that must match to resume into an existing output folder (they change the results)."""
+IDENTITY_DEFAULTS = {"dataset": "r2r"}
+"""Identity fields a folder written before they existed lacks, and the value it ran with."""
 RUN_KIND = "eval"
 RUN_MARKERS = (RUN_FILE, RESULTS_FILE)
 """Files only an eval run writes: a non-empty folder without them (or our lock) is refused."""
@@ -70,8 +76,6 @@ HASH_SHOWN = 12
 """Hex digits of a digest shown in an identity mismatch message."""
 RECORD_KEYS = ("instr_id", "trajectory", "submission")
 """Keys every ``results.jsonl`` record must have (else the line is rejected and its episode rerun)."""
-GT_RECORD_KEYS = ("metrics", "official")
-"""Keys a record must also have on a split with ground truth."""
 
 
 @dataclass
@@ -80,10 +84,13 @@ class EvalConfig:
 
     agent: str = "shortest"
     """Registered agent name (``shortest``, ``random``, ``stop``, ``tagavlm``, ...)."""
+    dataset: str = "r2r"
+    """Registered dataset (``r2r``, ``r4r``, ``reverie``): its files, metrics and submission."""
     split: str = "val_unseen"
-    """Annotation split: ``{data_dir}/r2r/R2R_{split}.json`` must exist."""
+    """Annotation split of the dataset, e.g. ``{data_dir}/r2r/R2R_{split}.json``."""
     data_dir: Path | None = None
-    """Folder with ``r2r/`` and ``connectivity/``; default ``$TAGAVLM_DATA_DIR``."""
+    """Folder with the dataset's folder (``r2r/``, ``r4r/``, ``reverie/``) and ``connectivity/``; default
+    ``$TAGAVLM_DATA_DIR``."""
     output: Path | None = None
     """Output folder; default ``runs/{agent}_{split}``. Reusing it resumes the run."""
     batch_size: int = 8
@@ -106,6 +113,9 @@ class EvalConfig:
             raise ConfigError("agent: must be a non-empty agent name")
         if not self.split:
             raise ConfigError("split: must be a non-empty split name")
+        from ..datasets import get_dataset
+
+        get_dataset(self.dataset)  # an unknown name is refused before anything else
         if self.batch_size < 1:
             raise ConfigError(f"batch_size: must be >= 1, got {self.batch_size}")
         if self.max_decisions < 1:
@@ -116,11 +126,16 @@ class EvalConfig:
             check_output_path(self.output)
 
     def resolved_data_dir(self) -> Path:
-        """``data_dir`` or ``$TAGAVLM_DATA_DIR``, checked to hold ``r2r/`` and ``connectivity/``."""
-        return resolve_data_dir(self.data_dir)
+        """``data_dir`` or ``$TAGAVLM_DATA_DIR``, checked to hold the dataset's folder and ``connectivity/``."""
+        from ..datasets import get_dataset
+
+        return resolve_data_dir(self.data_dir, subdir=get_dataset(self.dataset).data_subdir)
 
     def resolved_output(self) -> Path:
-        return self.output if self.output is not None else DEFAULT_OUTPUT_ROOT / f"{self.agent}_{self.split}"
+        if self.output is not None:
+            return self.output
+        prefix = "" if self.dataset == "r2r" else f"{self.dataset}_"
+        return DEFAULT_OUTPUT_ROOT / f"{prefix}{self.agent}_{self.split}"
 
 
 @dataclass
@@ -134,18 +149,19 @@ class EvalOutcome:
     """metrics.json content; ``None`` keys are absent for a split without ground truth."""
 
 
-def resolve_data_dir(data_dir: str | os.PathLike | None, field: str = "data_dir") -> Path:
-    """``data_dir`` or ``$TAGAVLM_DATA_DIR``, checked to hold ``r2r/`` and ``connectivity/``
-    (errors name ``field``, the config field or flag the user sets)."""
+def resolve_data_dir(data_dir: str | os.PathLike | None, field: str = "data_dir", subdir: str = "r2r") -> Path:
+    """``data_dir`` or ``$TAGAVLM_DATA_DIR``, checked to hold ``subdir`` (the dataset's folder: ``r2r``,
+    ``r4r``, ``reverie``) and ``connectivity/`` (errors name ``field``, the config field or flag the user sets)."""
     if data_dir is None:
         env = os.environ.get(DATA_DIR_ENV)
         if not env:
             raise ConfigError(f"{field}: not set; pass --data-dir DIR or set {DATA_DIR_ENV}")
         data_dir = env
     data_dir = Path(data_dir)
-    for sub in ("r2r", "connectivity"):
+    for sub in (subdir, "connectivity"):
         if not (data_dir / sub).is_dir():
-            raise ConfigError(f"{field}: {data_dir / sub} not found (expected a folder with r2r/ and connectivity/)")
+            raise ConfigError(f"{field}: {data_dir / sub} not found (expected a folder with {subdir}/ and "
+                              "connectivity/)")
     return data_dir
 
 
@@ -218,15 +234,18 @@ def _used_paths(value: Any, prefix: str) -> dict[str, str]:
 
 
 def data_fingerprint(cfg: EvalConfig, annotations: Path, connectivity_files: list[Path], items: list[dict],
-                     options: Any = None) -> dict:
-    """What determines the results besides the config fields: see the module docstring."""
+                     options: Any = None, other_files: Sequence[Path] = ()) -> dict:
+    """What determines the results besides the config fields: see the module docstring.
+    ``other_files``: the dataset's files besides the annotations (REVERIE's ``BBoxes.json``)."""
     ids = hashlib.sha256("\n".join(item["instr_id"] for item in items).encode()).hexdigest()
     conn = hashlib.sha256()
     for path in connectivity_files:
         conn.update(f"{path.name}\0{_sha256_file(path)}\n".encode())
+    extra = {f"{path.name}_sha256": _sha256_file(path) for path in other_files}
     return {
         "annotations": annotations.name,
         "annotations_sha256": _sha256_file(annotations),
+        **extra,
         "connectivity_sha256": conn.hexdigest(),
         "connectivity_files": len(connectivity_files),
         "max_episodes": cfg.max_episodes,
@@ -262,12 +281,13 @@ def _check_resume_identity(output: Path, mine: dict) -> None:
         raise ConfigError(f"{run_file}: expected an object; delete the output folder or choose another --output")
     diffs: list[tuple[str, Any, Any]] = []
     for key in IDENTITY_FIELDS:
-        if key == "fingerprint" and isinstance(stored.get(key), dict):
-            for sub in sorted(set(mine[key]) | set(stored[key])):
-                if mine[key].get(sub) != stored[key].get(sub):
-                    diffs.append((f"fingerprint.{sub}", stored[key].get(sub), mine[key].get(sub)))
-        elif mine[key] != stored.get(key):
-            diffs.append((key, stored.get(key), mine[key]))
+        theirs = stored.get(key, IDENTITY_DEFAULTS.get(key))
+        if key == "fingerprint" and isinstance(theirs, dict):
+            for sub in sorted(set(mine[key]) | set(theirs)):
+                if mine[key].get(sub) != theirs.get(sub):
+                    diffs.append((f"fingerprint.{sub}", theirs.get(sub), mine[key].get(sub)))
+        elif mine[key] != theirs:
+            diffs.append((key, theirs, mine[key]))
     if diffs:
         details = ", ".join(f"{k}: folder has {_short(theirs)}, this run has {_short(ours)}"
                             for k, theirs, ours in diffs)
@@ -389,18 +409,16 @@ def read_results(path: Path, known_ids: set[str] | None = None) -> dict[str, dic
     return read_results_file(path, known_ids).done
 
 
-def _summary_table(metrics: dict[str, Any]) -> str:
-    cols = [("TL", "lengths"), ("NE", "nav_error"), ("OSR", "oracle_sr"), ("SR", "sr"), ("SPL", "spl"),
-            ("nDTW", "nDTW"), ("SDTW", "SDTW"), ("CLS", "CLS"), ("steps", "action_steps")]
-    header = f"agent {metrics['agent']} | split {metrics['split']} | episodes {metrics['episodes']}"
-    if "sr" not in metrics:
+def _summary_table(metrics: dict[str, Any], dataset: Any = None) -> str:
+    """The lines ``tagavlm eval`` prints: a header, then the dataset's table (:meth:`Dataset.summary_lines`)."""
+    from ..datasets import get_dataset
+
+    dataset = dataset or get_dataset(metrics.get("dataset"))
+    shown = "" if dataset.name == "r2r" else f"dataset {dataset.name} | "
+    header = f"{shown}agent {metrics['agent']} | split {metrics['split']} | episodes {metrics['episodes']}"
+    if not any(key in metrics for _, key in dataset.summary_columns):
         return header + "\n(no ground truth in this split: submission file written, no metrics)"
-    names = " ".join(f"{name:>7}" for name, _ in cols)
-    values = " ".join(f"{metrics[key]:7.2f}" for _, key in cols)
-    off = metrics["official"]
-    official = (f"official: SR {off['success_rate']:.4f}  OSR {off['oracle_rate']:.4f}  SPL {off['spl']:.4f}  "
-                f"NE {off['nav_error']:.3f}  TL {off['length']:.3f}")
-    return "\n".join([header, names, values, official])
+    return "\n".join([header, *dataset.summary_lines(metrics)])
 
 
 def _connectivity_files(data_dir: Path, items: list[dict]) -> list[Path]:
@@ -418,35 +436,45 @@ def _results_text(records: list[dict]) -> str:
 
 @dataclass
 class _Prepared:
-    """Everything a run checks before it writes: config, data, episode selection, identity."""
+    """Everything a run checks before it writes: config, dataset, data, episode selection, identity."""
 
     data_dir: Path
     output: Path
+    dataset: Any
     env: Any
     items: list[dict]
     has_gt: bool
     fingerprint: dict
     identity: dict
 
+    @property
+    def required(self) -> tuple[str, ...]:
+        """Keys every record of this run must have (else its line is rejected and the episode rerun)."""
+        return RECORD_KEYS + (self.dataset.gt_record_keys if self.has_gt else ())
+
 
 def _prepare(cfg: EvalConfig) -> _Prepared:
+    from ..datasets import get_dataset
     from .agents import validate_agent_options
     from .connectivity import Connectivity
     from .env import R2RBatchEnv
-    from .episodes import load_episodes, split_file
 
     # The agent and its option names first: a bad key is refused before any file is read or hashed.
     options = validate_agent_options(cfg.agent, cfg)
+    dataset = get_dataset(cfg.dataset)
     data_dir = cfg.resolved_data_dir()
     output = check_output_path(cfg.resolved_output())
     connectivity = Connectivity(data_dir)
-    episodes = load_episodes(data_dir, cfg.split, connectivity, cfg.allow_non_walk_gt)
-    env = R2RBatchEnv(data_dir, cfg.split, batch_size=cfg.batch_size, connectivity=connectivity, episodes=episodes)
+    episodes = dataset.load(data_dir, cfg.split, connectivity, cfg.allow_non_walk_gt)
+    extra = {"object_boxes": dataset.object_boxes(data_dir)} if dataset.grounding else {}
+    env = R2RBatchEnv(data_dir, cfg.split, batch_size=cfg.batch_size, connectivity=connectivity, episodes=episodes,
+                      **extra)
     items = env.data if cfg.max_episodes is None else env.data[:cfg.max_episodes]
-    has_gt = all(item["instr_id"] in env.gt_trajs for item in items)
-    fingerprint = data_fingerprint(cfg, split_file(data_dir, cfg.split), _connectivity_files(data_dir, items), items,
-                                   options)
-    return _Prepared(data_dir, output, env, items, has_gt, fingerprint, _identity(cfg, fingerprint))
+    has_gt = all(dataset.has_gt(item) for item in items)
+    annotations, *other_files = dataset.data_files(data_dir, cfg.split)
+    fingerprint = data_fingerprint(cfg, annotations, _connectivity_files(data_dir, items), items, options,
+                                   other_files)
+    return _Prepared(data_dir, output, dataset, env, items, has_gt, fingerprint, _identity(cfg, fingerprint))
 
 
 def _rank_files(output: Path) -> list[Path]:
@@ -485,8 +513,9 @@ def _check_rank_header(path: Path, identity: dict) -> None:
 def _check_record(prep: _Prepared, path: Path, record: dict) -> None:
     """Refuse a finished record unless it is what this run would have written for its trajectory: a
     walk from the episode's start along graph edges (the submission the same walk) and, on a split
-    with ground truth, metrics equal to those rescored from it. Edited records (failures turned to
-    successes) or records scored on other data are named instead of folded in."""
+    with ground truth, scores equal to those the dataset gives it (:meth:`Dataset.score`). Edited
+    records (failures turned to successes) or records scored on other data are named instead of
+    folded in."""
     from .submission import SubmissionError, check_walk
 
     instr_id = record["instr_id"]
@@ -504,11 +533,11 @@ def _check_record(prep: _Prepared, path: Path, record: dict) -> None:
             raise SubmissionError("its submission triples are not the trajectory's viewpoints")
     except SubmissionError as exc:
         raise ConfigError(f"{where}: {exc}; delete the line (or the file) to rerun the episode") from None
-    if instr_id not in prep.env.gt_trajs:
+    if not prep.dataset.has_gt(item):
         return
     try:
-        rescored = _scores(prep.env, instr_id, trajectory, submission)
-    except (KeyError, ValueError) as exc:
+        rescored = prep.dataset.score(prep.env, item, record)
+    except (KeyError, ValueError, TypeError) as exc:
         raise ConfigError(f"{where}: cannot be rescored ({exc}); delete the line (or the file) to rerun the "
                           "episode") from None
     if {key: record.get(key) for key in rescored} != rescored:
@@ -516,29 +545,19 @@ def _check_record(prep: _Prepared, path: Path, record: dict) -> None:
                           "a run scored on other data); delete the line (or the file) to rerun the episode")
 
 
-def _scores(env: Any, instr_id: str, trajectory: list, submission: list) -> dict:
-    """``{"metrics": DUET's episode scores, "official": the official evaluation's}`` of one episode."""
-    from .metrics import official_episode_metrics
-
-    scan, gt_path = env.gt_trajs[instr_id]
-    graph = env.connectivity.graph(scan)
-    return {"metrics": env.eval_item(instr_id, trajectory),
-            "official": official_episode_metrics(graph.shortest_distances, graph.is_edge, submission, gt_path)}
-
-
-def _read_checked(prep: _Prepared, path: Path, required: tuple[str, ...], rank_file: bool) -> ResultsFile:
+def _read_checked(prep: _Prepared, path: Path, rank_file: bool) -> ResultsFile:
     """:func:`read_results_file` of ``results.jsonl`` or a rank file, every record re-checked
     (:func:`_check_record`), a rank file's header first (:func:`_check_rank_header`)."""
     known = {item["instr_id"] for item in prep.items}
     if rank_file and path.is_file():
         _check_rank_header(path, prep.identity)
-    found = read_results_file(path, known, required, header=RANK_HEADER_KEY if rank_file else None)
+    found = read_results_file(path, known, prep.required, header=RANK_HEADER_KEY if rank_file else None)
     for record in found.done.values():
         _check_record(prep, path, record)
     return found
 
 
-def _fold_rank_files(prep: _Prepared, required: tuple[str, ...]) -> dict[str, dict]:
+def _fold_rank_files(prep: _Prepared) -> dict[str, dict]:
     """Rank 0 at the start of a run: every finished record of ``results.jsonl`` and of the rank files.
 
     Rank files left by an earlier sharded run (finished or killed, any number of ranks) are merged
@@ -547,12 +566,12 @@ def _fold_rank_files(prep: _Prepared, required: tuple[str, ...]) -> dict[str, di
     re-checked against its trajectory first (:func:`_check_record`).
     """
     results_path = prep.output / RESULTS_FILE
-    found = _read_checked(prep, results_path, required, rank_file=False)
+    found = _read_checked(prep, results_path, rank_file=False)
     rejected = found.rejected
     done = found.done
     leftovers = _rank_files(prep.output)
     for path in leftovers:
-        part = _read_checked(prep, path, required, rank_file=True)
+        part = _read_checked(prep, path, rank_file=True)
         rejected += part.rejected
         for instr_id, record in part.done.items():
             done.setdefault(instr_id, record)
@@ -567,11 +586,12 @@ def _fold_rank_files(prep: _Prepared, required: tuple[str, ...]) -> dict[str, di
     return done
 
 
-def _score(env: Any, result: Any) -> dict:
-    """The ``results.jsonl`` record of one finished episode (metrics where the split has ground truth)."""
+def _score(prep: _Prepared, result: Any) -> dict:
+    """The ``results.jsonl`` record of one finished episode (the dataset's scores where it has ground truth)."""
     line = result.to_json()
-    if result.instr_id in env.gt_trajs:
-        line.update(_scores(env, result.instr_id, result.trajectory, result.submission))
+    item = prep.env.by_instr_id[result.instr_id]
+    if prep.dataset.has_gt(item):
+        line.update(prep.dataset.score(prep.env, item, line))
     return line
 
 
@@ -593,101 +613,145 @@ def run_evaluation(cfg: EvalConfig, stream=None) -> EvalOutcome:
 
 
 def _run_evaluation(cfg: EvalConfig, stream: Any, ctx: Any) -> EvalOutcome:
-    from tqdm import tqdm
-
-    from .agents import build_agent
-    from .metrics import aggregate, aggregate_official
-    from .run_folder import verify_holder
-    from .runner import run_episodes
-    from .sharding import shard_items
-    from .submission import build_submission, write_submission
-
+    """The phases of a run, as the training recipe's: prepare (check everything, lock the folder, build
+    the agent), start (fold earlier records, write ``run.json``, pick this rank's shard), run the shard,
+    merge (rank 0: ``results.jsonl`` in split order), finalize (submission and ``metrics.json``)."""
     prep = ctx.step(lambda: _prepare(cfg))
     folder = ctx.step(lambda: open_run_folder(prep.output, RUN_KIND, RUN_MARKERS, lock=ctx.is_main))
     try:
-        holder = ctx.all_gather(folder.holder)[0]
-        ctx.step(lambda: None if ctx.is_main else verify_holder(prep.output, holder))
-        ctx.step(lambda: _check_resume_identity(prep.output, prep.identity) if ctx.is_main else None)
-        if ctx.distributed:
-            _use_local_device(ctx.local_rank)
-
-        def make_agent():
-            agent = build_agent(cfg.agent, cfg, prep.env)
-            if agent.requires_privileged and not prep.has_gt:
-                raise ConfigError(f"agent: {cfg.agent!r} needs the ground truth (it reads the goal), but split "
-                                  f"{cfg.split} has no ground-truth paths; run it on a split with paths")
-            return agent
-
-        agent = ctx.step(make_agent)
-        # An agent with a compatibility profile (TagaVLM: compat + every switch) reports it resolved.
-        report = getattr(agent, "fidelity_report", None)
-        fidelity = report() if callable(report) else None
-        required = RECORD_KEYS + (GT_RECORD_KEYS if prep.has_gt else ())
-
-        def start() -> dict[str, dict]:
-            if not ctx.is_main:
-                return {}
-            folded = _fold_rank_files(prep, required)  # refuses foreign or edited records before any write
-            record = to_dict(cfg)
-            record["data_dir"] = str(prep.data_dir)
-            record["output"] = str(prep.output)
-            record["fingerprint"] = prep.fingerprint
-            if fidelity is not None:
-                record["fidelity"] = fidelity
-            write_json_atomic(prep.output / RUN_FILE, record)
-            return folded
-
-        done = ctx.step(start)
-        finished = set(ctx.all_gather(sorted(done))[0])
-        todo = [item for item in prep.items if item["instr_id"] not in finished]
-        mine = shard_items(todo, ctx.world_size)[ctx.rank] if ctx.distributed else todo
-        own_path = prep.output / (RANK_RESULTS_FILE.format(rank=ctx.rank) if ctx.distributed else RESULTS_FILE)
-        label = f"{cfg.agent} {cfg.split}" + (f" rank 0/{ctx.world_size}" if ctx.distributed else "")
-
-        def run_shard() -> None:
-            log = AppendLog(own_path, header=rank_file_header(prep.identity) if ctx.distributed else None)
-            with log, tqdm(total=len(prep.items) if not ctx.distributed else len(mine),
-                           initial=len(prep.items) - len(todo) if not ctx.distributed else 0,
-                           disable=not cfg.progress or not ctx.is_main, desc=label, unit="ep",
-                           file=sys.stderr) as bar:
-
-                def on_result(result) -> None:
-                    line = _score(prep.env, result)
-                    log.append(json.dumps(line) + "\n")
-                    done[result.instr_id] = line
-                    bar.update(1)
-
-                run_episodes(prep.env, agent, mine, cfg.max_decisions, on_result)
-
-        ctx.step(run_shard)
+        run = _start(cfg, ctx, prep, folder)
+        ctx.step(lambda: _run_shard(run))
         if not ctx.is_main:
-            return EvalOutcome(output=prep.output, episodes=len(prep.items), newly_run=len(mine), metrics=None)
-        results_path = prep.output / RESULTS_FILE
-        if ctx.distributed:
-            for path in _rank_files(prep.output):
-                done.update(_read_checked(prep, path, required, rank_file=True).done)
-        ordered = [done[item["instr_id"]] for item in prep.items]
-        canonical = _results_text(ordered).encode("utf-8")
-        if not results_path.is_file() or results_path.read_bytes() != canonical:  # split order, whatever happened
-            write_bytes_atomic(results_path, canonical)
-        for path in _rank_files(prep.output):
-            path.unlink()
-        submission_path = write_submission(prep.output / SUBMISSION_FILE.format(split=cfg.split),
-                                           build_submission(ordered), prep.env.data, prep.env.connectivity,
-                                           require_all=cfg.max_episodes is None)
-        metrics: dict[str, Any] = {"agent": cfg.agent, "split": cfg.split, "episodes": len(ordered)}
-        if prep.has_gt:
-            metrics.update(aggregate([r["metrics"] for r in ordered]))
-            metrics["official"] = aggregate_official([r["official"] for r in ordered])
-        if fidelity is not None:
-            metrics["fidelity"] = fidelity
-        write_json_atomic(prep.output / METRICS_FILE, metrics)
+            return EvalOutcome(output=prep.output, episodes=len(prep.items), newly_run=len(run.mine), metrics=None)
+        ordered = _merge(run)
+        metrics, submission_path = _finalize(run, ordered)
     finally:
         folder.release()
-    print(_summary_table(metrics), file=stream)
-    print(f"wrote {results_path}, {prep.output / METRICS_FILE} and {submission_path}", file=stream)
-    return EvalOutcome(output=prep.output, episodes=len(ordered), newly_run=len(todo),
+    print(_summary_table(metrics, prep.dataset), file=stream)
+    print(f"wrote {prep.output / RESULTS_FILE}, {prep.output / METRICS_FILE} and {submission_path}", file=stream)
+    return EvalOutcome(output=prep.output, episodes=len(ordered), newly_run=len(run.todo),
                        metrics=metrics if prep.has_gt else None)
+
+
+@dataclass
+class _Run:
+    """A started run: what every later phase reads."""
+
+    cfg: EvalConfig
+    ctx: Any
+    prep: _Prepared
+    agent: Any
+    fidelity: dict | None
+    done: dict[str, dict]
+    """Finished records by ``instr_id`` (rank 0: every rank's, once merged)."""
+    todo: list[dict]
+    """Episodes no earlier run finished."""
+    mine: list[dict]
+    """This rank's shard of ``todo``."""
+
+
+def _build_agent(cfg: EvalConfig, prep: _Prepared) -> Any:
+    from .agents import build_agent
+
+    agent = build_agent(cfg.agent, cfg, prep.env)
+    if agent.requires_privileged and not prep.has_gt:
+        raise ConfigError(f"agent: {cfg.agent!r} needs the ground truth (it reads the goal), but split "
+                          f"{cfg.split} has no ground-truth paths; run it on a split with paths")
+    return agent
+
+
+def _start(cfg: EvalConfig, ctx: Any, prep: _Prepared, folder: Any) -> _Run:
+    """Check the folder's holder and identity, build the agent, fold earlier records (rank 0), write
+    ``run.json`` and pick this rank's shard of the episodes still to run."""
+    from .run_folder import verify_holder
+    from .sharding import shard_items
+
+    holder = ctx.all_gather(folder.holder)[0]
+    ctx.step(lambda: None if ctx.is_main else verify_holder(prep.output, holder))
+    ctx.step(lambda: _check_resume_identity(prep.output, prep.identity) if ctx.is_main else None)
+    if ctx.distributed:
+        _use_local_device(ctx.local_rank)
+    agent = ctx.step(lambda: _build_agent(cfg, prep))
+    # An agent with a compatibility profile (TagaVLM: compat + every switch) reports it resolved.
+    report = getattr(agent, "fidelity_report", None)
+    fidelity = report() if callable(report) else None
+
+    def fold_and_record() -> dict[str, dict]:
+        if not ctx.is_main:
+            return {}
+        folded = _fold_rank_files(prep)  # refuses foreign or edited records before any write
+        record = to_dict(cfg)
+        record["data_dir"] = str(prep.data_dir)
+        record["output"] = str(prep.output)
+        record["fingerprint"] = prep.fingerprint
+        if fidelity is not None:
+            record["fidelity"] = fidelity
+        write_json_atomic(prep.output / RUN_FILE, record)
+        return folded
+
+    done = ctx.step(fold_and_record)
+    finished = set(ctx.all_gather(sorted(done))[0])
+    todo = [item for item in prep.items if item["instr_id"] not in finished]
+    mine = shard_items(todo, ctx.world_size)[ctx.rank] if ctx.distributed else todo
+    return _Run(cfg, ctx, prep, agent, fidelity, done, todo, mine)
+
+
+def _run_shard(run: _Run) -> None:
+    """Run this rank's episodes, appending each record as it finishes (rank files under a launcher)."""
+    from tqdm import tqdm
+
+    from .runner import run_episodes
+
+    cfg, ctx, prep = run.cfg, run.ctx, run.prep
+    own_path = prep.output / (RANK_RESULTS_FILE.format(rank=ctx.rank) if ctx.distributed else RESULTS_FILE)
+    label = f"{cfg.agent} {cfg.split}" + (f" rank 0/{ctx.world_size}" if ctx.distributed else "")
+    log = AppendLog(own_path, header=rank_file_header(prep.identity) if ctx.distributed else None)
+    with log, tqdm(total=len(prep.items) if not ctx.distributed else len(run.mine),
+                   initial=len(prep.items) - len(run.todo) if not ctx.distributed else 0,
+                   disable=not cfg.progress or not ctx.is_main, desc=label, unit="ep", file=sys.stderr) as bar:
+
+        def on_result(result) -> None:
+            line = _score(prep, result)
+            log.append(json.dumps(line) + "\n")
+            run.done[result.instr_id] = line
+            bar.update(1)
+
+        run_episodes(prep.env, run.agent, run.mine, cfg.max_decisions, on_result)
+
+
+def _merge(run: _Run) -> list[dict]:
+    """Rank 0: every rank's records (re-checked) into ``results.jsonl`` in split order, whatever happened."""
+    prep = run.prep
+    if run.ctx.distributed:
+        for path in _rank_files(prep.output):
+            run.done.update(_read_checked(prep, path, rank_file=True).done)
+    ordered = [run.done[item["instr_id"]] for item in prep.items]
+    results_path = prep.output / RESULTS_FILE
+    canonical = _results_text(ordered).encode("utf-8")
+    if not results_path.is_file() or results_path.read_bytes() != canonical:
+        write_bytes_atomic(results_path, canonical)
+    for path in _rank_files(prep.output):
+        path.unlink()
+    return ordered
+
+
+def _finalize(run: _Run, ordered: list[dict]) -> tuple[dict[str, Any], Path]:
+    """The submission (validated by the dataset) and ``metrics.json`` (the dataset's averages)."""
+    from .submission import write_submission
+
+    cfg, prep, dataset = run.cfg, run.prep, run.prep.dataset
+    entries = [dataset.submission_entry(record) for record in ordered]
+    dataset.validate_submission(entries, prep.env.data, prep.env.connectivity, require_all=cfg.max_episodes is None)
+    submission_path = write_submission(prep.output / SUBMISSION_FILE.format(split=cfg.split), entries)
+    metrics: dict[str, Any] = {"agent": cfg.agent, "split": cfg.split, "episodes": len(ordered)}
+    if dataset.name != "r2r":  # R2R's metrics.json keeps its keys (byte-identical to earlier runs)
+        metrics["dataset"] = dataset.name
+    if prep.has_gt:
+        metrics.update(dataset.aggregate(ordered))
+    if run.fidelity is not None:
+        metrics["fidelity"] = run.fidelity
+    write_json_atomic(prep.output / METRICS_FILE, metrics)
+    return metrics, submission_path
 
 
 def _use_local_device(local_rank: int) -> None:
@@ -696,44 +760,3 @@ def _use_local_device(local_rank: int) -> None:
 
     if torch.cuda.is_available():
         torch.cuda.set_device(local_rank % torch.cuda.device_count())
-
-
-def config_from_args(args: argparse.Namespace) -> EvalConfig:
-    """File, then the explicit flags, then ``--set`` overrides (later wins)."""
-    base: dict[str, Any] = {}
-    for flag, key in (("agent", "agent"), ("split", "split"), ("data_dir", "data_dir"), ("output", "output")):
-        value = getattr(args, flag, None)
-        if value is not None:
-            base[key] = value
-    if getattr(args, "no_progress", False):
-        base["progress"] = False
-    if getattr(args, "allow_non_walk_gt", False):
-        base["allow_non_walk_gt"] = True
-    return load_config(EvalConfig, args.config, list(args.set or []), base=base)
-
-
-def _run_command(args: argparse.Namespace) -> int:
-    cfg = config_from_args(args)
-    run_evaluation(cfg)
-    return 0
-
-
-def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Register ``tagavlm eval``."""
-    parser = subparsers.add_parser(
-        "eval", help="evaluate an agent on an R2R split (built-in harness)",
-        description=__doc__.split("\n\n")[0],
-        epilog="Config fields: " + ", ".join(f.name for f in dataclasses.fields(EvalConfig)),
-    )
-    parser.add_argument("--config", type=Path, help="YAML file mapped onto EvalConfig")
-    parser.add_argument("--set", action="append", metavar="KEY=VALUE",
-                        help="override a config field (repeatable), e.g. --set batch_size=16")
-    parser.add_argument("--agent", help="agent name (overrides the config)")
-    parser.add_argument("--split", help="split name, e.g. val_unseen")
-    parser.add_argument("--data-dir", dest="data_dir", help="folder with r2r/ and connectivity/")
-    parser.add_argument("--output", help="output folder (reuse it to resume)")
-    parser.add_argument("--no-progress", dest="no_progress", action="store_true", help="hide the progress bar")
-    parser.add_argument("--allow-non-walk-gt", dest="allow_non_walk_gt", action="store_true",
-                        help="score ground-truth paths that are not walks on the navigation graph")
-    parser.set_defaults(func=_run_command)
-    return parser

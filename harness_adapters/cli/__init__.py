@@ -16,7 +16,7 @@ from collections.abc import Sequence
 from tagavlm_plugin.errors import is_user_error, user_message
 
 SUBCOMMANDS = (
-    "harness_adapters.builtin.evaluate:add_parser",  # eval
+    "harness_adapters.cli.eval:add_eval_command",  # eval
     "harness_adapters.cli.list_adapters:add_list_adapters_command",  # list-adapters
     "harness_adapters.cli.convert:add_convert_command",  # convert
     "harness_adapters.cli.demo:add_demo_command",  # demo
