@@ -21,7 +21,14 @@ The loop owns the rules every harness shares:
   on (:meth:`EpisodeRecord.check_path`, the one hop check): a silent teleport across the map would
   inflate every metric;
 - the episode ends at a stop or after the last decision (a move there is walked, then the episode
-  is a forced stop, as DUET's budget).
+  is a forced stop, as DUET's budget);
+- the grounding step (REVERIE): when the agent declares ``grounds_objects`` and the episode's final
+  typed observation has ``objects`` (not ``None``), ``agent.ground_batch(final observations,
+  indices)`` names the object of every episode that ended, once per episode, the episodes that
+  ended at the same decision in one call; a forced stop is first observed again at its final
+  viewpoint. An empty ``objects`` gives ``None`` without asking the agent; an id that is not one of
+  the final objects is refused (:class:`ActionError`). The answer is
+  :attr:`EpisodeRecord.pred_obj_id`. A harness without objects sees no extra call at all.
 """
 from __future__ import annotations
 
@@ -58,6 +65,8 @@ class EpisodeRecord:
     decision's observation (a multi-hop action by its first hop)."""
     seen_views: dict[str, dict[str, int]] = field(default_factory=dict)
     """Viewpoint stood on -> {candidate viewpoint -> view index in which it was seen}."""
+    pred_obj_id: str | None = None
+    """The grounding step's answer (an id of the final observation's objects); ``None``: no prediction."""
 
     def observe(self, ob: Observation) -> None:
         views = self.seen_views.setdefault(ob.viewpoint, {})
@@ -109,6 +118,27 @@ class Harness(abc.ABC):
         return from_duet(ob, privileged)
 
 
+def _ground(agent: NavAgent, records: Sequence[EpisodeRecord], ended: Sequence[tuple[int, Observation]],
+            batch_size: int) -> None:
+    """The grounding step for the episodes ``ended`` at one decision: ``(batch index, final observation)``."""
+    asked = []
+    for i, ob in ended:
+        if ob.objects:
+            asked.append((i, ob))
+    if not asked:
+        return
+    indices = [i for i, _ in asked]
+    answers = agent.ground_batch([ob for _, ob in asked], None if len(asked) == batch_size else indices)
+    if len(answers) != len(asked):
+        raise ActionError(f"agent {agent.name!r} returned {len(answers)} object ids for {len(asked)} observations")
+    for (i, ob), answer in zip(asked, answers):
+        ids = [o.obj_id for o in ob.objects]
+        if answer is not None and answer not in ids:
+            raise ActionError(f"agent {agent.name!r}, episode {records[i].instr_id}: object {answer!r} is not one "
+                              f"of the objects visible from {ob.viewpoint} ({', '.join(ids)})")
+        records[i].pred_obj_id = answer
+
+
 def run_batch(harness: Harness, agent: NavAgent, max_decisions: int = MAX_DECISIONS) -> list[EpisodeRecord]:
     """Run one batch of ``harness`` to the end with ``agent``; one record per element, in order."""
     if max_decisions < 1:
@@ -118,6 +148,7 @@ def run_batch(harness: Harness, agent: NavAgent, max_decisions: int = MAX_DECISI
     records = [EpisodeRecord(ep.instr_id, ep.scan, [[ep.start_viewpoint]]) for ep in episodes]
     privileged = bool(getattr(agent, "requires_privileged", False))
     typed = bool(getattr(agent, "typed_observations", False))
+    grounds = bool(getattr(agent, "grounds_objects", False))
     active = list(range(len(episodes)))
     for decision in range(max_decisions):
         if not active:
@@ -134,6 +165,8 @@ def run_batch(harness: Harness, agent: NavAgent, max_decisions: int = MAX_DECISI
             raise ActionError(f"agent {agent.name!r} returned {len(actions)} actions for {len(active)} observations")
         last = decision == max_decisions - 1
         still_active = []
+        ended: list[tuple[int, Observation]] = []  # (batch index, final observation): stopped here
+        forced: list[int] = []  # moved at the last decision: observed again below (grounding only)
         for i, ob, native_ob, action in zip(active, observations, current, actions):
             record = records[i]
             record.decisions += 1
@@ -142,12 +175,23 @@ def run_batch(harness: Harness, agent: NavAgent, max_decisions: int = MAX_DECISI
                 record.check_path(ob.viewpoint, action.path, agent.name)
             record.options[decision] = option_index(ob, action)
             if action.stop:
+                # An observation without objects means a harness without them: nothing to ground.
+                if grounds and ob.objects is not None:
+                    ended.append((i, ob))
                 continue
             harness.move(i, native_ob, action, record)
             record.trajectory.append(list(action.path))
             if last:
                 record.forced_stop = True
+                if grounds and ob.objects is not None:
+                    forced.append(i)
             else:
                 still_active.append(i)
+        if forced:
+            finals = [harness.to_observation(ob, privileged) for ob in harness.observe(forced)]
+            ended += [(i, ob) for i, ob in zip(forced, finals) if ob.objects is not None]
+            ended.sort(key=lambda pair: pair[0])
+        if ended:
+            _ground(agent, records, ended, len(episodes))
         active = still_active
     return records
