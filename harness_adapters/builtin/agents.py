@@ -98,11 +98,17 @@ def _random_options(eval_config: Any) -> Any:
     return from_dict(RandomAgentOptions, _options(eval_config), "agent_options")
 
 
+def _shortest_options(eval_config: Any) -> Any:
+    from .baselines import ShortestAgentOptions
+
+    return from_dict(ShortestAgentOptions, _options(eval_config), "agent_options")
+
+
 def _shortest(eval_config: Any, env: "R2RBatchEnv") -> NavAgent:
     from .baselines import ShortestAgent
 
-    _no_options(eval_config)
-    return ShortestAgent(env.shortest_paths)
+    opts = _shortest_options(eval_config)
+    return ShortestAgent(env.shortest_paths, env.shortest_distances, oracle_object=opts.oracle_object)
 
 
 def _random(eval_config: Any, env: "R2RBatchEnv") -> NavAgent:
@@ -120,7 +126,7 @@ def _stop(eval_config: Any, env: "R2RBatchEnv") -> NavAgent:
     return StopAgent()
 
 
-register_agent("shortest", _shortest, options=_no_options)
+register_agent("shortest", _shortest, options=_shortest_options)
 register_agent("random", _random, options=_random_options)
 register_agent("stop", _stop, options=_no_options)
 register_agent("tagavlm", "harness_adapters.builtin.tagavlm_factory:build_tagavlm_agent",

@@ -6,24 +6,37 @@
 ``env.shortest_distances`` and ``env.eval_metrics(preds)``. Code written against DUET's
 ``env.env.sims[i].newEpisode(...)`` / ``getState()[0].navigableLocations`` runs unchanged.
 
+With ``object_boxes`` (a ``datasets.reverie.ObjectBoxes``: REVERIE's ``BBoxes.json``) every
+observation also lists the objects visible from its viewpoint, ``obj_ids`` (DUET's key, file order)
+and ``obj_sightings`` (``{obj_id: [[view_index, [x, y, w, h]], ...]}``, 640 x 480 view pixels); an
+episode with a target object (``obj_id``, and ``goal_viewpoints`` from
+``datasets.reverie.load_reverie_episodes``) adds DUET's privileged ``gt_obj_id`` and ``gt_end_vps``,
+and its ``distance`` is the geodesic distance to the nearest goal viewpoint (DUET's REVERIE env;
+goals off the graph are ignored). ``gt_trajs`` / ``eval_item`` stay R2R's: a dataset module scores.
+
 The simulator is MatterSim in discretised mode without rendering: a state is (scan, viewpoint,
 view index); headings snap to 30 degrees, elevation to the three rows. Images are referenced by
 (scan, viewpoint, pointId) and loaded elsewhere (image stores), never here.
 """
 from __future__ import annotations
 
+import math
 import random
 from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from tagavlm_plugin.constants import HORIZON_ROW, NUM_VIEWS, VIEW_STEP_RAD, VIEWS_PER_ROW
 
 from .candidates import Location, make_candidates, navigable_locations_at_view, view_elevation, view_heading
-from .connectivity import Connectivity
+from .connectivity import Connectivity, ScanGraph
 from .episodes import load_episodes, snap_heading
 from .metrics import aggregate, episode_metrics
+
+if TYPE_CHECKING:
+    from ..datasets.reverie import ObjectBoxes
 
 ELEVATION_ROWS = NUM_VIEWS // VIEWS_PER_ROW
 
@@ -135,13 +148,16 @@ class R2RBatchEnv:
     """DUET-compatible batch env over R2R episodes on the real (or synthetic) navigation graphs."""
 
     def __init__(self, data_dir: str | Path, split: str, batch_size: int = 1, seed: int = 0,
-                 connectivity: Connectivity | None = None, episodes: list[dict] | None = None) -> None:
+                 connectivity: Connectivity | None = None, episodes: list[dict] | None = None,
+                 object_boxes: ObjectBoxes | None = None) -> None:
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         self.data_dir = Path(data_dir)
         self.split = split
         self.name = split
         self.batch_size = batch_size
+        self.object_boxes = object_boxes
+        """The objects visible from each viewpoint (a grounding task such as REVERIE); ``None`` elsewhere."""
         self.connectivity = connectivity or Connectivity(self.data_dir)
         self.data: list[dict] = (
             episodes if episodes is not None else load_episodes(self.data_dir, split, self.connectivity)
@@ -217,7 +233,22 @@ class R2RBatchEnv:
         if item["instr_id"] in self.gt_trajs:
             # Geodesic distance to the goal; privileged, as in DUET.
             obs["distance"] = graph.distance(state.location.viewpointId, item["path"][-1])
+        if self.object_boxes is not None:
+            self._add_objects(obs, item, graph)
         return obs
+
+    def _add_objects(self, obs: dict, item: dict, graph: ScanGraph) -> None:
+        """REVERIE's keys (see the module docstring) of the observation ``obs`` of episode ``item``."""
+        visible = self.object_boxes.visible(obs["scan"], obs["viewpoint"])
+        obs["obj_ids"] = list(visible)
+        obs["obj_sightings"] = {obj_id: [[s.view_index, list(s.box)] for s in obj.sightings]
+                                for obj_id, obj in visible.items()}
+        if "obj_id" in item:
+            goals = item["goal_viewpoints"]
+            obs["gt_obj_id"] = item["obj_id"]
+            obs["gt_end_vps"] = list(goals)
+            obs["distance"] = min((graph.distance(obs["viewpoint"], vp) for vp in goals if vp in graph),
+                                  default=math.inf)
 
     def _get_obs(self) -> list[dict]:
         return [self.observation(i) for i in range(len(self.batch))]

@@ -4,7 +4,9 @@ The episode loop is :func:`harness_adapters.loop.run_batch`; :class:`BuiltinHarn
 env's part of it: ``env.reset(batch)`` starts a batch, a move's ``path`` is teleported hop by hop,
 facing after each hop the view in which its target was seen (DUET's teleport), and each hop's
 ``[viewpoint, heading, elevation]`` goes into the episode's submission. Results come back as
-:class:`EpisodeResult` (``results.jsonl``'s lines).
+:class:`EpisodeResult` (``results.jsonl``'s lines). On an env with ``object_boxes`` (REVERIE) the
+observations list the visible objects, the loop's grounding step runs, and every result carries
+``pred_obj_id``.
 """
 from __future__ import annotations
 
@@ -37,10 +39,17 @@ class EpisodeResult:
     """True when the budget ran out before the agent chose stop."""
     scores: list[dict | None] = field(default_factory=list)
     """The agent's optional per-decision action scores."""
+    pred_obj_id: str | None = None
+    """The predicted object (grounding tasks); ``None``: no prediction."""
+    grounding: bool = False
+    """True on a grounding task (REVERIE): the record carries ``pred_obj_id`` (R2R's records do not)."""
 
     def to_json(self) -> dict:
-        return {"instr_id": self.instr_id, "scan": self.scan, "trajectory": self.trajectory,
-                "submission": self.submission, "decisions": self.decisions, "forced_stop": self.forced_stop}
+        out = {"instr_id": self.instr_id, "scan": self.scan, "trajectory": self.trajectory,
+               "submission": self.submission, "decisions": self.decisions, "forced_stop": self.forced_stop}
+        if self.grounding:
+            out["pred_obj_id"] = self.pred_obj_id
+        return out
 
 
 class BuiltinHarness(Harness):
@@ -51,6 +60,11 @@ class BuiltinHarness(Harness):
         self.env = env
         self.items = list(items)
         self.submissions: list[list[list]] = []
+
+    @property
+    def grounding(self) -> bool:
+        """Whether the observations list objects (the env has REVERIE's boxes): the grounding step runs."""
+        return self.env.object_boxes is not None
 
     def start(self) -> tuple[list, list[dict]]:
         observations = self.env.reset(self.items)
@@ -78,7 +92,7 @@ def run_batch(env: R2RBatchEnv, agent: NavAgent, items: Sequence[dict],
     harness = BuiltinHarness(env, items)
     records = loop.run_batch(harness, agent, max_decisions)
     return [EpisodeResult(item["instr_id"], item["scan"], record.trajectory, submission, record.decisions,
-                          record.forced_stop, record.scores)
+                          record.forced_stop, record.scores, record.pred_obj_id, harness.grounding)
             for item, record, submission in zip(items, records, harness.submissions)]
 
 
