@@ -108,7 +108,9 @@ def _shortest(eval_config: Any, env: "R2RBatchEnv") -> NavAgent:
     from .baselines import ShortestAgent
 
     opts = _shortest_options(eval_config)
-    return ShortestAgent(env.shortest_paths, env.shortest_distances, oracle_object=opts.oracle_object)
+    # Distances choose among REVERIE's goal viewpoints; an env without them still runs R2R.
+    return ShortestAgent(env.shortest_paths, getattr(env, "shortest_distances", None),
+                         oracle_object=opts.oracle_object)
 
 
 def _random(eval_config: Any, env: "R2RBatchEnv") -> NavAgent:
