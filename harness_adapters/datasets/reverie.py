@@ -386,6 +386,11 @@ class Reverie(Dataset):
         pred = record.get("pred_obj_id")
         if pred is not None and not isinstance(pred, str):
             raise ValueError(f"'pred_obj_id' must be an object id string or null, got {pred!r:.40}")
+        boxes = getattr(env, "object_boxes", None)
+        if pred is not None and boxes is not None:
+            last = record["trajectory"][-1][-1]
+            if pred not in boxes.visible(item["scan"], last):
+                raise ValueError(f"'pred_obj_id' {pred} is not an object visible from the stop viewpoint {last}")
         return {"metrics": episode_metrics(env.shortest_distances[item["scan"]], record["trajectory"], item["path"],
                                            item["goal_viewpoints"], pred, item["obj_id"])}
 
