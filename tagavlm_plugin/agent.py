@@ -38,6 +38,20 @@ Global actions become ``Action.move(topo_map.path_to(target))``: every hop an ob
 model derives positions from the mask), with each row's node distance matrix zero-padded to the
 largest node count. Batch size does not change the decisions (tested).
 
+**Grounding** (REVERIE; ``grounding: {enabled, system_prompt}``, :class:`~tagavlm_plugin.grounding.
+GroundingConfig`). When an episode of a grounding task ends, the harness loop calls
+:meth:`TagaVLMAgent.ground_batch` with the final observations: the candidates are the observation's
+``objects`` in order, each shown by its box cropped from its largest sighting's view in the agent's
+image store (``grounding.object_crops`` / ``object_image``; 640 x 480 boxes scaled to the store's
+size), in the grounding prompt (``grounding.build_grounding_prompt``). Its ``<obj>k</obj>`` answers
+are scored by the constrained scorer whatever ``decode`` is (so the answer is always a candidate);
+images go through the same processor, pixel dtype and pooling rule as node images, and prompts are
+batched ``batch_size`` at a time, left-padded. The crops are no topological nodes: node distances
+are all zero, so STAR-Att adds no bias, and the authors' decode-time bias is not applied (the
+authors' release has no grounding step; ``fidelity_report`` says ``grounding: ours``). No object
+visible: no prediction, no model call. ``enabled: false``: :attr:`grounds_objects` is False and
+every prediction is ``None``.
+
 The agent never reads the privileged observation keys (``gt_path``, ``distance``, ``path_id``).
 """
 from __future__ import annotations
@@ -56,6 +70,7 @@ from .config_utils import AGENT_OPTIONS_SECTION, ConfigError, from_dict, read_ag
 from .constants import MAX_DECISIONS
 from .decoding import ConstrainedDecoder, DecodingContext, decoder_class, decoder_names
 from .errors import missing_path_message
+from .grounding import GroundingConfig, GroundingPrompt, build_grounding_prompt, object_crops, object_image
 from .image_stores import STORE_PATH_FIELDS, ImageStore, ImageStoreConfig, node_image, open_image_store
 from .processing import TagaVLMProcessor
 from .prompt import (
@@ -194,6 +209,9 @@ class TagaVLMAgentConfig:
     attention: str = "auto"
     """STAR attention kernel: ``auto`` (the fastest exact one measured: ``star_sdpa``, see
     ``star_attention.resolve_star_attention``), ``star_sdpa``, ``star_flex`` or ``star_eager``."""
+    grounding: GroundingConfig = field(default_factory=GroundingConfig)
+    """The REVERIE grounding step (``enabled``, ``system_prompt``); ``docs/BENCHMARKS.md``. Our step:
+    the authors' release has none, so no profile changes it."""
 
     def __post_init__(self) -> None:
         if self.compat not in PROFILES:
@@ -201,6 +219,8 @@ class TagaVLMAgentConfig:
         profile = PROFILES[self.compat]
         if isinstance(self.fidelity, dict):
             self.fidelity = from_dict(FidelityOptions, self.fidelity, "fidelity")
+        if isinstance(self.grounding, dict):
+            self.grounding = from_dict(GroundingConfig, self.grounding, "grounding")
         unset = [f.name for f in dataclasses.fields(FidelityOptions) if getattr(self.fidelity, f.name) is None]
         self.fidelity = dataclasses.replace(self.fidelity, **{name: profile[name] for name in unset})
         if self.decode is None:
@@ -242,9 +262,12 @@ class TagaVLMAgentConfig:
                 setattr(self, name, Path(value))
 
     def fidelity_report(self) -> dict[str, Any]:
-        """The profile and the resolved value of every switch (what ``tagavlm eval`` records)."""
+        """The profile and the resolved value of every switch (what ``tagavlm eval`` records), and
+        ``grounding``: ``ours`` (this project's REVERIE grounding step, which the authors' release
+        does not have, under either profile) or ``off``."""
         return {"compat": self.compat, "decode": self.decode, "budget_fallback": self.budget_fallback,
-                "max_new_tokens": self.max_new_tokens, **dataclasses.asdict(self.fidelity)}
+                "max_new_tokens": self.max_new_tokens, **dataclasses.asdict(self.fidelity),
+                "grounding": "ours" if self.grounding.enabled else "off"}
 
     def effective_prompt(self) -> PromptConfig:
         """``prompt`` with the profile's prompt switches applied (system text, node order, instruction)."""
@@ -274,6 +297,12 @@ class AgentStats:
     image_cache_hits: int = 0
     model_seconds: float = 0.0
     vision_seconds: float = 0.0
+    groundings: int = 0
+    """Grounding prompts scored (one per episode ended with at least one visible object)."""
+    grounding_images: int = 0
+    """Object crops run through the vision tower for them."""
+    grounding_seconds: float = 0.0
+    """Wall time of the grounding step (crops, vision tower and scoring)."""
 
 
 @dataclass
@@ -308,6 +337,8 @@ class TagaVLMAgent(NavAgent):
     name = "tagavlm"
     requires_privileged = False
     typed_observations = True
+    grounds_objects = True
+    """False on an agent built with ``grounding: {enabled: false}`` (set per instance)."""
 
     def __init__(self, config: TagaVLMAgentConfig, model: Any, tokenizer: Any, image_store: ImageStore) -> None:
         self.config = config
@@ -317,6 +348,8 @@ class TagaVLMAgent(NavAgent):
         self.processor = TagaVLMProcessor.from_model_config(tokenizer, model.config, padding_side="left")
         self.image_store = image_store
         self.max_decisions = config.max_decisions
+        if not config.grounding.enabled:
+            self.grounds_objects = False  # type: ignore[misc]  # per instance: the harness then asks for nothing
         self.stats = AgentStats()
         self._end_id = tokenizer.convert_tokens_to_ids(IM_END)
         if self._end_id is None or self._end_id == getattr(tokenizer, "unk_token_id", object()):
@@ -335,6 +368,8 @@ class TagaVLMAgent(NavAgent):
             suppressed=self._suppressed, answer_tokens=self._answer_tokens,
             continuation_batch_size=config.continuation_batch_size, max_new_tokens=config.max_new_tokens,
             answer_parsing=self.fidelity.answer_parsing))
+        self._constrained: ConstrainedDecoder | None = None
+        """The constrained scorer when ``decode`` is another decoder (grounding, ``_score_answers``)."""
 
     def fidelity_report(self) -> dict[str, Any]:
         """The compatibility profile and every resolved switch (see :class:`FidelityOptions`)."""
@@ -484,15 +519,9 @@ class TagaVLMAgent(NavAgent):
     def _model_inputs(self, states: list[_EpisodeState], prompts: list[NavPrompt],
                       pooled: bool = True) -> dict[str, Any]:
         features = self._visual_tokens(states, prompts, pooled)  # (N, T, H), row-major node order
-        rows = [self.processor.encode_text(prompt.text) for prompt in prompts]
-        width = max(len(ids) for ids in rows)
-        input_ids = torch.full((len(rows), width), int(self.processor.pad_token_id), dtype=torch.long)  # (B, L)
-        attention_mask = torch.zeros((len(rows), width), dtype=torch.long)  # (B, L)
-        for r, ids in enumerate(rows):  # left padding: the answer follows the last prompt token
-            input_ids[r, width - len(ids):] = torch.tensor(ids, dtype=torch.long)
-            attention_mask[r, width - len(ids):] = 1
-        inputs: dict[str, Any] = {"input_ids": input_ids.to(self.device),
-                                  "attention_mask": attention_mask.to(self.device), "image_features": features}
+        inputs = self._text_inputs([prompt.text for prompt in prompts])
+        width = inputs["input_ids"].shape[1]
+        inputs["image_features"] = features
         most = max(len(prompt.nodes) for prompt in prompts)
         distances = torch.zeros((len(prompts), most, most), dtype=torch.float32)  # (B, K, K), zero-padded
         if self.config.use_star:  # all-zero distances = no STAR bias (the no-STAR ablation)
@@ -505,6 +534,27 @@ class TagaVLMAgent(NavAgent):
             images_per_row = max(len(prompt.nodes) for prompt in prompts)
             inputs["star_prompt_length"] = width + (features.shape[1] - 1) * images_per_row
         return inputs
+
+    def _text_inputs(self, texts: Sequence[str]) -> dict[str, Any]:
+        """``input_ids`` and ``attention_mask`` (B, L) of prompt texts, left-padded (the answer follows
+        the last prompt token of every row; the model derives positions from the mask), on the device."""
+        rows = [self.processor.encode_text(text) for text in texts]
+        width = max(len(ids) for ids in rows)
+        input_ids = torch.full((len(rows), width), int(self.processor.pad_token_id), dtype=torch.long)  # (B, L)
+        attention_mask = torch.zeros((len(rows), width), dtype=torch.long)  # (B, L)
+        for r, ids in enumerate(rows):
+            input_ids[r, width - len(ids):] = torch.tensor(ids, dtype=torch.long)
+            attention_mask[r, width - len(ids):] = 1
+        return {"input_ids": input_ids.to(self.device), "attention_mask": attention_mask.to(self.device)}
+
+    def _encode(self, images: Sequence[Any], pooled: bool) -> torch.Tensor:
+        """(n, T, H) visual tokens of PIL images (one vision-tower forward): the processor, the profile's
+        pixel dtype, the model's device and dtype. Node images and object crops both come through here."""
+        pixels = self.processor.image_processor(list(images))  # (n, 3, S, S)
+        if self.fidelity.pixel_dtype == "float16":
+            pixels = pixels.to(torch.float16)  # the authors' processor output, in any model dtype
+        pixels = pixels.to(self.device, dtype=self.model.dtype)
+        return self.model.encode_images(pixels, pool=pooled)  # (n, T or T_unpooled, H)
 
     def _node_distances(self, st: _EpisodeState, prompt: NavPrompt) -> torch.Tensor:
         """(N, N) float32 metres between the prompt's nodes, from the source the profile names."""
@@ -538,12 +588,7 @@ class TagaVLMAgent(NavAgent):
                 for start in range(0, len(keys), self.config.vision_batch_size):
                     chunk = keys[start:start + self.config.vision_batch_size]
                     images = [node_image(self.image_store, scan, spec) for scan, spec in chunk]
-                    # pixels: (n, 3, S, S)
-                    pixels = self.processor.image_processor(images)
-                    if self.fidelity.pixel_dtype == "float16":
-                        pixels = pixels.to(torch.float16)  # the authors' processor output, in any model dtype
-                    pixels = pixels.to(self.device, dtype=self.model.dtype)
-                    encoded.append(self.model.encode_images(pixels, pool=pooled))  # (n, T or T_unpooled, H)
+                    encoded.append(self._encode(images, pooled))  # (n, T or T_unpooled, H)
             tokens = torch.cat(encoded)  # (M, T, H)
             for (scan, spec), row in zip(keys, tokens):
                 for st in missing[(scan, spec)]:
@@ -567,13 +612,92 @@ class TagaVLMAgent(NavAgent):
             ids = self._answer_ids[answer] = self.processor.encode_text(answer + ANSWER_END)
         return ids
 
-    def _score_answers(self, inputs: dict[str, torch.Tensor], prompts: list[NavPrompt]) -> list[dict[str, float]]:
-        """P(answer) for every valid answer of every prompt, normalised per prompt (the constrained
-        decoder's scores, whichever decoder the agent runs)."""
+    def _score_answers(self, inputs: dict[str, torch.Tensor], prompts: Sequence[Any]) -> list[dict[str, float]]:
+        """P(answer) for every valid answer of every prompt (navigation or grounding), normalised per
+        prompt (the constrained decoder's scores, whichever decoder the agent runs)."""
         decoder = self.decoder
         if not isinstance(decoder, ConstrainedDecoder):
-            decoder = ConstrainedDecoder(decoder.context)
+            if self._constrained is None:
+                self._constrained = ConstrainedDecoder(decoder.context)
+            decoder = self._constrained
         return decoder.probabilities(inputs, prompts)
+
+    # ------------------------------------------------------------------ grounding (REVERIE)
+    def ground_batch(self, observations: Sequence[Observation], indices: Sequence[int] | None = None
+                     ) -> list[str | None]:
+        """The predicted object id of each final observation: the most probable of its ``objects``
+        (the first on ties), ``None`` where it has none or grounding is disabled (see the module
+        docstring; :meth:`score_objects` gives the probabilities)."""
+        return [None if scores is None else max(scores, key=scores.get)
+                for scores in self.score_objects(observations, indices)]
+
+    def score_objects(self, observations: Sequence[Observation], indices: Sequence[int] | None = None
+                      ) -> list[dict[str, float] | None]:
+        """``{obj_id: P(object)}`` over each final observation's ``objects`` (in their order, summing to
+        1), ``None`` where it has no object (``objects`` None or empty: no model call) or grounding is
+        disabled. ``indices`` map the observations onto the reset episodes, as in :meth:`act_batch`."""
+        indices = list(range(len(observations))) if indices is None else list(indices)
+        if len(indices) != len(observations):
+            raise ValueError(f"ground_batch: {len(observations)} observations but {len(indices)} indices")
+        results: list[dict[str, float] | None] = [None] * len(observations)
+        if not self.grounds_objects:
+            return results
+        started = time.perf_counter()
+        pending: dict[int, tuple[str, GroundingPrompt]] = {}  # k -> (scan, prompt)
+        for k, (ob, i) in enumerate(zip(observations, indices)):
+            if not 0 <= i < len(self._states):
+                raise IndexError(f"ground_batch: index {i} is outside the {len(self._states)} reset episodes")
+            st = self._states[i]
+            ob = as_observation(ob)
+            where = f"episode {st.episode.instr_id}"
+            if ob.instr_id is not None and ob.instr_id != st.episode.instr_id:
+                raise ValueError(f"ground_batch: observation of {ob.instr_id} passed for {where} "
+                                 "(indices do not match reset_batch)")
+            if st.expected_viewpoint is not None and ob.viewpoint != st.expected_viewpoint:
+                raise ValueError(f"ground_batch: {where} ended at {st.expected_viewpoint} but the final "
+                                 f"observation is at {ob.viewpoint}")
+            if not ob.objects:
+                continue
+            crops = object_crops(ob.objects, ob.viewpoint, where)
+            try:
+                prompt = build_grounding_prompt(st.episode.instruction, crops, self.config.grounding,
+                                                normalise=self._prompt_config.normalise_instruction)
+            except ValueError as exc:
+                raise ValueError(f"{where}: {exc}") from None
+            pending[k] = (st.episode.scan, prompt)
+        # Single-crop prompts are fed unpooled under pool_single_image: false, as single-node prompts are.
+        groups: dict[bool, list[int]] = {}
+        for k, (_, prompt) in pending.items():
+            groups.setdefault(self.fidelity.pool_single_image or len(prompt.objects) > 1, []).append(k)
+        for pooled, members in groups.items():
+            for start in range(0, len(members), self.config.batch_size):
+                chunk = members[start:start + self.config.batch_size]
+                with torch.inference_mode():
+                    inputs = self._grounding_inputs([pending[k] for k in chunk], pooled)
+                    probabilities = self._score_answers(inputs, [pending[k][1] for k in chunk])
+                for k, probs in zip(chunk, probabilities):
+                    prompt = pending[k][1]
+                    results[k] = {prompt.valid_actions[answer]: p for answer, p in probs.items()}
+        self.stats.groundings += len(pending)
+        self.stats.grounding_seconds += time.perf_counter() - started
+        return results
+
+    def _grounding_inputs(self, items: Sequence[tuple[str, GroundingPrompt]], pooled: bool) -> dict[str, Any]:
+        """Model inputs of grounding prompts: their crops' visual tokens (row-major, the i-th
+        ``<image>`` of a row its i-th object), left-padded text, and all-zero node distances (the crops
+        are no map nodes: STAR adds no bias)."""
+        crops = [(scan, crop) for scan, prompt in items for crop in prompt.objects]
+        step = self.config.vision_batch_size
+        features = torch.cat([
+            self._encode([object_image(self.image_store, scan, crop) for scan, crop in crops[start:start + step]],
+                         pooled)
+            for start in range(0, len(crops), step)])  # (N, T, H)
+        self.stats.grounding_images += len(crops)
+        inputs = self._text_inputs([prompt.text for _, prompt in items])
+        inputs["image_features"] = features
+        most = max(len(prompt.objects) for _, prompt in items)
+        inputs["node_distances"] = torch.zeros((len(items), most, most), dtype=torch.float32, device=self.device)
+        return inputs
 
 
 __all__ = ["TagaVLMAgent", "TagaVLMAgentConfig", "AgentStats", "load_agent_config", "STOP_KEY"]

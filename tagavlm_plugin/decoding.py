@@ -8,7 +8,10 @@ and calls :meth:`Decoder.decide` per batch of prompts. Two are built in:
 * ``constrained`` (:class:`ConstrainedDecoder`): every valid answer (``<stop>`` and
   ``<node>i</node>`` of the action space, each closed by ``<|im_end|>``) scored by
   :class:`AnswerScorer`, a softmax over them, the most probable taken; it gives a probability per
-  action (``scores_answers``), which the ``best_scored`` budget fall-back needs.
+  action (``scores_answers``), which the ``best_scored`` budget fall-back needs. The agent's
+  REVERIE grounding step scores its ``<obj>k</obj>`` answers with the same class
+  (:meth:`ConstrainedDecoder.probabilities` takes any prompt with ``valid_actions``), whatever
+  ``decode`` the navigation uses.
 * ``generate`` (:class:`GenerateDecoder`): greedy generation, then parsing (``answer_parsing``:
   ours or the authors' rule); anything unparseable or outside the action space is stop.
 
@@ -26,12 +29,21 @@ from __future__ import annotations
 import abc
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Protocol
 
 import torch
 from transformers import DynamicCache
 
 from .prompt import NavPrompt, parse_answer_authors, valid_answer_index
+
+
+class AnswerPrompt(Protocol):
+    """What the constrained scorer needs of a prompt: its valid answers (a navigation
+    :class:`~tagavlm_plugin.prompt.NavPrompt` or a ``grounding.GroundingPrompt``)."""
+
+    @property
+    def valid_actions(self) -> dict[str, Any]:
+        """Answer string (without ``<|im_end|>``) -> what it names."""
 
 
 @dataclass
@@ -200,9 +212,14 @@ class ConstrainedDecoder(Decoder):
         self.scorer = AnswerScorer(context.model, context.vocab_limit, context.pad_id,
                                    context.continuation_batch_size)
 
-    def probabilities(self, inputs: dict[str, Any], prompts: Sequence[NavPrompt]) -> list[dict[str, float]]:
+    def probabilities(self, inputs: dict[str, Any], prompts: Sequence[AnswerPrompt]) -> list[dict[str, float]]:
         """P(answer) for every valid answer of every prompt, normalised per prompt."""
-        answers = [list(prompt.valid_actions) for prompt in prompts]
+        return self.answer_probabilities(inputs, [list(prompt.valid_actions) for prompt in prompts])
+
+    def answer_probabilities(self, inputs: dict[str, Any], answers: Sequence[Sequence[str]]
+                             ) -> list[dict[str, float]]:
+        """P(answer) for the answer strings ``answers[r]`` (each closed by ``<|im_end|>`` when scored)
+        after prompt row ``r`` of ``inputs``: a softmax of their summed token log-probabilities."""
         tokens = [[self.context.answer_tokens(a) for a in row] for row in answers]
         log_probs = self.scorer.score_continuations(inputs, tokens)
         result = []
@@ -252,5 +269,5 @@ class GenerateDecoder(Decoder):
         return choices, [None] * len(prompts)
 
 
-__all__ = ["AnswerScorer", "ConstrainedDecoder", "Decoder", "DecodingContext", "GenerateDecoder",
+__all__ = ["AnswerPrompt", "AnswerScorer", "ConstrainedDecoder", "Decoder", "DecodingContext", "GenerateDecoder",
            "decoder_class", "decoder_names", "register_decoder", "unregister_decoder"]

@@ -11,7 +11,10 @@ User turn (one line)::
 
 in the same ChatML framing as the navigation prompt (:func:`prompt.chatml`), with its own system
 prompt (:func:`default_grounding_system_prompt`, replaceable by ``GroundingConfig.system_prompt``).
-The i-th ``<image>`` is ``objects[i]``. This module knows text and crops, not tensors.
+The i-th ``<image>`` is ``objects[i]``. :func:`object_crops` turns the typed observation's
+:class:`~tagavlm_plugin.agent_api.ObjectView` list into the crops (each by its largest sighting),
+refusing a malformed one with a line naming the object. This module knows text and crops, not
+tensors; ``TagaVLMAgent.ground_batch`` runs the model on them.
 """
 from __future__ import annotations
 
@@ -22,7 +25,8 @@ from typing import Sequence
 
 from PIL import Image
 
-from .constants import IMAGE_PLACEHOLDER
+from .agent_api import ObjectView
+from .constants import IMAGE_PLACEHOLDER, NUM_VIEWS
 from .prompt import ANSWER_END, chatml, check_instruction, check_system_prompt
 
 OBJECT_ANSWER_TEMPLATE = "<obj>{index}</obj>"
@@ -32,12 +36,16 @@ BOX_VIEW_SIZE = (640, 480)
 
 @dataclass(frozen=True)
 class GroundingConfig:
-    """How the grounding prompt is built."""
+    """The grounding step's options (``agent_options.grounding`` of a TagaVLM eval config)."""
 
+    enabled: bool = True
+    """False: the agent names no object (``grounds_objects`` is False, every ``pred_obj_id`` None)."""
     system_prompt: str | None = None
     """Replace the built-in system prompt (another checkpoint's wording)."""
 
     def __post_init__(self) -> None:
+        if not isinstance(self.enabled, bool):
+            raise ValueError(f"GroundingConfig.enabled: expected true/false, got {self.enabled!r}")
         check_system_prompt(self.system_prompt, "GroundingConfig.system_prompt")
 
 
@@ -146,6 +154,34 @@ def crop_object(view: Image.Image, box: Sequence[float], box_view_size: tuple[in
     right = max(min(math.ceil((x + w) * sx), width), left + 1)
     bottom = max(min(math.ceil((y + h) * sy), height), top + 1)
     return view.crop((left, top, right, bottom))
+
+
+def object_crops(objects: Sequence[ObjectView], viewpoint: str, where: str = "") -> list[ObjectCrop]:
+    """One :class:`ObjectCrop` per object, in order, each shown by its largest sighting
+    (:meth:`ObjectView.largest`). A sighting with a view index outside ``0..NUM_VIEWS - 1`` or a box
+    that is not four finite numbers with a non-negative width and height, or an object with no
+    sighting, raises ``ValueError`` naming the object (and ``where``, e.g. the episode)."""
+    prefix = f"{where}: " if where else ""
+    crops = []
+    for obj in objects:
+        if not obj.sightings:
+            raise ValueError(f"{prefix}object {obj.obj_id} has no sighting (no view shows it, so it cannot be shown)")
+        for sighting in obj.sightings:
+            try:
+                view_index, box = sighting
+                box = tuple(float(v) for v in box)
+            except (TypeError, ValueError):
+                raise ValueError(f"{prefix}object {obj.obj_id}: sighting {sighting!r} is not "
+                                 f"(view_index, (x, y, w, h))") from None
+            if isinstance(view_index, bool) or not isinstance(view_index, int) or not 0 <= view_index < NUM_VIEWS:
+                raise ValueError(f"{prefix}object {obj.obj_id}: view index {view_index!r} is outside "
+                                 f"0..{NUM_VIEWS - 1}")
+            if len(box) != 4 or not all(math.isfinite(v) for v in box) or box[2] < 0 or box[3] < 0:
+                raise ValueError(f"{prefix}object {obj.obj_id}: box {list(box)} in view {view_index} is not "
+                                 "x, y, w, h (finite, w and h >= 0)")
+        view_index, box = obj.largest()
+        crops.append(ObjectCrop(str(obj.obj_id), viewpoint, int(view_index), tuple(float(v) for v in box)))
+    return crops
 
 
 def object_image(store, scan: str, obj: ObjectCrop) -> Image.Image:
