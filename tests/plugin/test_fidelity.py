@@ -125,8 +125,9 @@ def test_profiles_name_every_switch_and_resolve():
     ours = TagaVLMAgentConfig()
     assert ours.compat == "ours" and ours.decode == "constrained" and ours.budget_fallback == "best_scored"
     authors = from_dict(TagaVLMAgentConfig, {"compat": "authors"})
-    assert authors.fidelity_report() == {"compat": "authors", **PROFILES["authors"]}
-    assert ours.fidelity_report() == {"compat": "ours", **PROFILES["ours"]}
+    # grounding: our REVERIE step under either profile (the authors' release has none)
+    assert authors.fidelity_report() == {"compat": "authors", **PROFILES["authors"], "grounding": "ours"}
+    assert ours.fidelity_report() == {"compat": "ours", **PROFILES["ours"], "grounding": "ours"}
     mixed = from_dict(TagaVLMAgentConfig, {"compat": "authors", "decode": "constrained",
                                            "fidelity": {"node_order": "visit"}})
     assert mixed.decode == "constrained" and mixed.fidelity.node_order == "visit"
