@@ -4,7 +4,10 @@
 config's ``agent_options`` section, a :class:`~tagavlm_plugin.agent.TagaVLMAgentConfig` mapping:
 a bad key or value fails as ``agent_options.<field>``. Fields the eval config already decides
 are inherited when ``agent_options`` leaves them out: the decision budget (``max_decisions``) and
-the model batch (``batch_size``, the harness's episodes per ``act_batch``).
+the model batch (``batch_size``, the harness's episodes per ``act_batch``; also the grounding
+prompts per forward). ``agent_options.grounding`` (``enabled``, ``system_prompt``;
+:class:`~tagavlm_plugin.grounding.GroundingConfig`) switches the REVERIE grounding step; on a dataset
+without objects (R2R, R4R) it is never called.
 """
 from __future__ import annotations
 
