@@ -19,6 +19,7 @@ tensors; ``TagaVLMAgent.ground_batch`` runs the model on them.
 from __future__ import annotations
 
 import math
+import operator
 import re
 from dataclasses import dataclass
 from typing import Sequence
@@ -173,14 +174,18 @@ def object_crops(objects: Sequence[ObjectView], viewpoint: str, where: str = "")
             except (TypeError, ValueError):
                 raise ValueError(f"{prefix}object {obj.obj_id}: sighting {sighting!r} is not "
                                  f"(view_index, (x, y, w, h))") from None
-            if isinstance(view_index, bool) or not isinstance(view_index, int) or not 0 <= view_index < NUM_VIEWS:
+            try:
+                index = None if isinstance(view_index, bool) else operator.index(view_index)
+            except TypeError:
+                index = None
+            if index is None or not 0 <= index < NUM_VIEWS:
                 raise ValueError(f"{prefix}object {obj.obj_id}: view index {view_index!r} is outside "
                                  f"0..{NUM_VIEWS - 1}")
             if len(box) != 4 or not all(math.isfinite(v) for v in box) or box[2] < 0 or box[3] < 0:
                 raise ValueError(f"{prefix}object {obj.obj_id}: box {list(box)} in view {view_index} is not "
                                  "x, y, w, h (finite, w and h >= 0)")
         view_index, box = obj.largest()
-        crops.append(ObjectCrop(str(obj.obj_id), viewpoint, int(view_index), tuple(float(v) for v in box)))
+        crops.append(ObjectCrop(str(obj.obj_id), viewpoint, operator.index(view_index), tuple(float(v) for v in box)))
     return crops
 
 

@@ -106,8 +106,10 @@ def _reference(model, tokenizer, store, episode: Episode, ob: Observation) -> di
 
 def test_the_answer_is_always_one_of_the_candidates(model, tokenizer):
     counts = [1, 2, 3, 5, 8, 13]
-    for options in ({}, {"decode": "generate", "budget_fallback": "authors"}, {"compat": "authors"}):
-        agent = _agent(model, tokenizer, **options)
+    bf16 = copy.deepcopy(model)  # the agent casts its model in place
+    for weights, options in ((model, {}), (model, {"decode": "generate", "budget_fallback": "authors"}),
+                             (model, {"compat": "authors"}), (bf16, {"dtype": "bfloat16"})):
+        agent = _agent(weights, tokenizer, **options)
         episodes, observations = _episodes(counts)
         agent.reset_batch(episodes)
         answers = agent.ground_batch(observations)
@@ -282,6 +284,9 @@ def test_grounding_options_are_validated_and_reach_the_prompt(model, tokenizer, 
     ((ObjectView("43", ((3, (0, 0, 9, 9)), (-1, (0, 0, 10, 10)))),), "object 43: view index -1 is outside"),
     ((ObjectView("44", ((3, (0, 0, float("nan"), 9)),)),), r"object 44: box \[0.0, 0.0, nan, 9.0\] in view 3"),
     ((ObjectView("45", ((3, (0, 0, 9)),)),), "object 45: box"),
+    ((ObjectView("47", (("3", (0, 0, 9, 9)),)),), "object 47: view index '3' is outside 0..35"),
+    ((ObjectView("48", ((True, (0, 0, 9, 9)),)),), "object 48: view index True is outside"),
+    ((ObjectView("49", ((3,),)),), r"object 49: sighting \(3,\) is not \(view_index, \(x, y, w, h\)\)"),
     ((ObjectView("46", ((3, (0, 0, 9, 9)),)), ObjectView("46", ((4, (0, 0, 9, 9)),))),
      r"episode ep0: build_grounding_prompt: object ids repeat"),
 ])
@@ -292,6 +297,16 @@ def test_bad_objects_are_one_line_errors_naming_the_object(model, tokenizer, mon
     with pytest.raises(ValueError, match=match) as info:
         agent.ground_batch([Observation("v", objects=objects)])
     assert "\n" not in str(info.value)
+
+
+def test_sightings_read_from_json_or_numpy_are_accepted(model, tokenizer):
+    """Lists for boxes and numpy integers for view indices (what a harness may hand over) are fine."""
+    agent = _agent(model, tokenizer)
+    agent.reset_batch([Episode("ep0", SCAN, "v", 0.0, INSTRUCTION)])
+    objects = (ObjectView("1", ((np.int64(4), [0, 0, 50, 50]), (np.int32(35), [10, 10, 20, 20]))),
+               ObjectView("2", ((0, (1.5, 2.5, 30.0, 40.0)),)))
+    (scores,) = agent.score_objects([Observation("v", objects=objects)])
+    assert list(scores) == ["1", "2"]
 
 
 def test_mismatched_observations_are_refused(model, tokenizer):
