@@ -635,7 +635,9 @@ class TagaVLMAgent(NavAgent):
                       ) -> list[dict[str, float] | None]:
         """``{obj_id: P(object)}`` over each final observation's ``objects`` (in their order, summing to
         1), ``None`` where it has no object (``objects`` None or empty: no model call) or grounding is
-        disabled. ``indices`` map the observations onto the reset episodes, as in :meth:`act_batch`."""
+        disabled. ``indices`` map the observations onto the reset episodes, as in :meth:`act_batch`.
+        The crops come from the observation's ``viewpoint`` (where the harness says the episode ended)
+        and its episode's scan; every observation is checked before the model runs."""
         indices = list(range(len(observations))) if indices is None else list(indices)
         if len(indices) != len(observations):
             raise ValueError(f"ground_batch: {len(observations)} observations but {len(indices)} indices")
@@ -653,9 +655,6 @@ class TagaVLMAgent(NavAgent):
             if ob.instr_id is not None and ob.instr_id != st.episode.instr_id:
                 raise ValueError(f"ground_batch: observation of {ob.instr_id} passed for {where} "
                                  "(indices do not match reset_batch)")
-            if st.expected_viewpoint is not None and ob.viewpoint != st.expected_viewpoint:
-                raise ValueError(f"ground_batch: {where} ended at {st.expected_viewpoint} but the final "
-                                 f"observation is at {ob.viewpoint}")
             if not ob.objects:
                 continue
             crops = object_crops(ob.objects, ob.viewpoint, where)

@@ -309,7 +309,7 @@ def test_sightings_read_from_json_or_numpy_are_accepted(model, tokenizer):
     assert list(scores) == ["1", "2"]
 
 
-def test_mismatched_observations_are_refused(model, tokenizer):
+def test_mismatched_observations_are_refused(model, tokenizer, monkeypatch):
     agent = _agent(model, tokenizer)
     episodes, observations = _episodes([2, 2])
     agent.reset_batch(episodes)
@@ -319,6 +319,7 @@ def test_mismatched_observations_are_refused(model, tokenizer):
         agent.ground_batch([observations[0]], [5])
     with pytest.raises(ValueError, match="1 observations but 2 indices"):
         agent.ground_batch([observations[0]], [0, 1])
-    agent._states[0].expected_viewpoint = "elsewhere"  # where the last move took the agent
-    with pytest.raises(ValueError, match="episode ep0 ended at elsewhere but the final observation is at stop0"):
-        agent.ground_batch([observations[0]], [0])
+    bad = Observation("stop1", instr_id="ep1", objects=(ObjectView("x", ()),))
+    _forbid_model_calls(agent, monkeypatch)  # every observation is checked before the model runs
+    with pytest.raises(ValueError, match="episode ep1: object x has no sighting"):
+        agent.ground_batch([observations[0], bad], [0, 1])
