@@ -675,6 +675,10 @@ def _start(cfg: EvalConfig, ctx: Any, prep: _Prepared, folder: Any) -> _Run:
     # An agent with a compatibility profile (TagaVLM: compat + every switch) reports it resolved.
     report = getattr(agent, "fidelity_report", None)
     fidelity = report() if callable(report) else None
+    if fidelity is not None and not prep.dataset.grounding:
+        # The grounding step's switch means nothing where no episode grounds an object (R2R, R4R):
+        # left out, so an R2R run's run.json / metrics.json stay as they were before REVERIE.
+        fidelity = {key: value for key, value in fidelity.items() if key != "grounding"}
 
     def fold_and_record() -> dict[str, dict]:
         if not ctx.is_main:

@@ -33,7 +33,8 @@ def test_eval_writes_the_resolved_profile(tmp_path):
     options = {"compat": "authors", "fidelity": {"node_order": "visit"}}
     run_evaluation(EvalConfig(agent=AGENT, split="val_tiny", data_dir=world, output=out,
                               agent_options=options, progress=False))
-    expected = {"compat": "authors", **PROFILES["authors"], "node_order": "visit", "grounding": "ours"}
+    # no "grounding" entry on R2R: no episode grounds an object there
+    expected = {"compat": "authors", **PROFILES["authors"], "node_order": "visit"}
     assert json.loads((out / "metrics.json").read_text())["fidelity"] == expected
     assert json.loads((out / "run.json").read_text())["fidelity"] == expected
 
