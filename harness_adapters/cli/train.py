@@ -1,6 +1,7 @@
 """The ``tagavlm build-sap`` and ``tagavlm train`` subcommands (registered by ``harness_adapters.cli``).
 
     tagavlm build-sap --data-dir $DATA --split train --output data/sap/r2r_train
+    tagavlm build-sap --data-dir $DATA --dataset reverie --split train --output data/sap/reverie_train
     tagavlm build-sap --data-dir $DATA --split train \\
         --aug data/hm3d/R2R_scalevln_aug.json --aug-connectivity data/hm3d/connectivity --output data/sap/stage1
     tagavlm train --config eval_configs/train_stage2_r2r.yaml [--set optim.lr=2e-5 ...]
@@ -22,14 +23,18 @@ def add_build_sap_command(subparsers: argparse._SubParsersAction) -> argparse.Ar
     """Register ``tagavlm build-sap``; the parser's ``func`` runs it and returns the exit code."""
     parser = subparsers.add_parser(
         "build-sap",
-        help="cut R2R(-format) ground-truth paths into single-step action prediction samples",
+        help="cut ground-truth paths (R2R, R4R, REVERIE) into single-step action prediction samples",
         description="Replay every instruction's ground-truth path through the agent's topological map "
-                    "and write one SAP sample per step (JSON lines + manifest.json). Resumable: rerun "
-                    "the same command to finish an interrupted build.",
+                    "and write one SAP sample per step (JSON lines + manifest.json); on REVERIE also one "
+                    "grounding sample per instruction whose target is visible from the path's last "
+                    "viewpoint. Resumable: rerun the same command to finish an interrupted build.",
     )
-    parser.add_argument("--data-dir", required=True, type=Path, help="folder with r2r/ and connectivity/")
+    parser.add_argument("--data-dir", required=True, type=Path,
+                        help="folder with the dataset's folder (r2r/, r4r/, reverie/) and connectivity/")
+    parser.add_argument("--dataset", default=None,
+                        help="dataset of the --split files: r2r (default), r4r, reverie (any registered one)")
     parser.add_argument("--split", action="append", default=None, dest="splits",
-                        help="R2R split to include (repeatable; default: train)")
+                        help="split of --dataset to include (repeatable; default: train)")
     parser.add_argument("--aug", action="append", default=[], type=Path, metavar="FILE",
                         help="augmentation annotations in R2R format (repeatable, paired with --aug-connectivity)")
     parser.add_argument("--aug-connectivity", action="append", default=[], type=Path, metavar="DIR",
@@ -47,7 +52,7 @@ def run_build_sap_command(args: argparse.Namespace) -> int:
         SapBuildConfig,
         augmentation_source,
         build_sap,
-        r2r_split_source,
+        dataset_split_source,
     )
 
     if len(args.aug) != len(args.aug_connectivity):
@@ -55,7 +60,7 @@ def run_build_sap_command(args: argparse.Namespace) -> int:
               "--aug-connectivity folder(s); give one folder per file", file=sys.stderr)
         return 2
     try:
-        sources = [r2r_split_source(args.data_dir, split) for split in (args.splits or ["train"])]
+        sources = [dataset_split_source(args.data_dir, split, args.dataset) for split in (args.splits or ["train"])]
         sources += [augmentation_source(file, conn, f"aug_{i}_{Path(file).stem}")
                     for i, (file, conn) in enumerate(zip(args.aug, args.aug_connectivity))]
         config = SapBuildConfig(sources=tuple(sources), max_instructions=args.max_instructions)
@@ -82,6 +87,10 @@ def run_build_sap_command(args: argparse.Namespace) -> int:
             bar.close()
     print(f"{report.samples} SAP samples ({report.stop_samples} stop) from {report.instructions} instructions "
           f"({report.resumed_instructions} already built) in {report.seconds:.1f} s -> {args.output}")
+    if config.grounding:
+        print(f"{report.navigation_samples} navigation + {report.grounding_samples} grounding samples "
+              f"(up to {report.max_objects} objects); {report.grounding_skipped} instructions without a grounding "
+              "sample: their target is not visible from the last viewpoint")
     return 0
 
 
