@@ -11,7 +11,13 @@ row — short or long — ends at the last position and the answer of every row 
 otherwise dominate activation memory for nothing.
 
 Labels are ``IGNORE_INDEX`` everywhere except the answer tokens and the closing ``<|im_end|>``.
-``node_distances`` is (B, K, K) with K the most nodes in any row of the batch, zero-padded.
+``node_distances`` is (B, K, K) with K the most images in any row of the batch, zero-padded.
+
+A grounding example (REVERIE) is a row like any other, trained with the same loss on its answer
+tokens: its images are the object crops (:func:`tagavlm_plugin.grounding.object_image`, cut from the
+same image store's views), and its distance block stays all zeros, so STAR adds no bias in that row
+(objects have no spatial relation on the map), as in the agent's grounding step. Navigation rows
+are built exactly as before grounding samples existed.
 """
 from __future__ import annotations
 
@@ -22,10 +28,11 @@ import numpy as np
 import torch
 from PIL import Image
 
+from ..grounding import object_image
 from ..image_stores import ImageStore, node_image
 from ..modeling import IGNORE_INDEX
 from ..processing import TagaVLMProcessor
-from .dataset import SapExample
+from .dataset import Example, GroundingExample
 
 
 @dataclass
@@ -35,8 +42,8 @@ class SapBatch:
     input_ids: torch.LongTensor  # (B, L) left-padded
     attention_mask: torch.LongTensor  # (B, L)
     labels: torch.LongTensor  # (B, L) IGNORE_INDEX except answer + <|im_end|>
-    pixel_values: torch.Tensor  # (N, 3, S, S), node images of all rows, row-major
-    node_distances: torch.Tensor  # (B, K, K) metres, zero-padded
+    pixel_values: torch.Tensor  # (N, 3, S, S), node images (object crops in grounding rows) of all rows, row-major
+    node_distances: torch.Tensor  # (B, K, K) metres, zero-padded (all zero in grounding rows)
     answer_width: int
     """Longest answer (tokens, ``<|im_end|>`` included): the answers all lie in the last ``answer_width`` positions."""
     num_target_tokens: int
@@ -55,7 +62,7 @@ class SapBatch:
 
 
 class SapCollator:
-    """Turn :class:`SapExample` lists into :class:`SapBatch` (callable, picklable)."""
+    """Turn lists of :class:`SapExample` / :class:`GroundingExample` into :class:`SapBatch` (callable, picklable)."""
 
     def __init__(self, processor: TagaVLMProcessor, image_store: ImageStore, tokens_per_image: int,
                  max_length: int) -> None:
@@ -71,16 +78,18 @@ class SapCollator:
         processor = TagaVLMProcessor.from_model_config(tokenizer, model_config)
         return cls(processor, image_store, model_config.tokens_per_image, max_length)
 
-    def encode(self, example: SapExample) -> tuple[list[int], list[int]]:
+    def encode(self, example: Example) -> tuple[list[int], list[int]]:
         """(prompt ids, answer ids) of one example; ValueError naming the sample when it is wrong."""
         prompt_ids = self.processor.encode_text(example.prompt.text)
         answer_ids = self.processor.encode_text(example.answer)
-        where = f"sample {example.sample.instr_id} step {example.sample.step}"
+        grounding = isinstance(example, GroundingExample)
+        where = f"{'grounding sample' if grounding else 'sample'} {example.sample.instr_id} step {example.sample.step}"
         images = sum(1 for t in prompt_ids if t == self.image_token_id)
-        if images != len(example.prompt.nodes):
+        if images != example.num_images:
             raise ValueError(
                 f"{where}: the prompt tokenises to {images} image tokens (id {self.image_token_id}) for "
-                f"{len(example.prompt.nodes)} nodes (does the instruction tokenise to the image id?)"
+                f"{example.num_images} {'objects' if grounding else 'nodes'} "
+                "(does the instruction tokenise to the image id?)"
             )
         if self.image_token_id in answer_ids:
             raise ValueError(f"{where}: the answer {example.answer!r} contains an image token")
@@ -91,7 +100,13 @@ class SapCollator:
             )
         return prompt_ids, answer_ids
 
-    def __call__(self, examples: Sequence[SapExample]) -> SapBatch:
+    def images(self, example: Example) -> list[Image.Image]:
+        """The images of one row in placeholder order: node images, or a grounding row's object crops."""
+        if isinstance(example, GroundingExample):
+            return [object_image(self.image_store, example.scan, obj) for obj in example.prompt.objects]
+        return [node_image(self.image_store, example.scan, node.image) for node in example.prompt.nodes]
+
+    def __call__(self, examples: Sequence[Example]) -> SapBatch:
         if not examples:
             raise ValueError("SapCollator: empty batch")
         encoded = [self.encode(ex) for ex in examples]
@@ -108,13 +123,14 @@ class SapCollator:
             attention_mask[b, start:] = 1
             labels[b, width - len(answer_ids):] = torch.tensor(answer_ids, dtype=torch.long)
 
-        most_nodes = max(len(ex.prompt.nodes) for ex in examples)
+        most_nodes = max(ex.num_images for ex in examples)
         node_distances = torch.zeros((batch_size, most_nodes, most_nodes), dtype=torch.float32)  # (B, K, K)
         images: list[Image.Image] = []
         for b, ex in enumerate(examples):
-            dist = np.asarray(ex.prompt.node_distances, dtype=np.float32)  # (N_b, N_b)
-            node_distances[b, : dist.shape[0], : dist.shape[1]] = torch.from_numpy(dist)
-            images.extend(node_image(self.image_store, ex.scan, node.image) for node in ex.prompt.nodes)
+            if not isinstance(ex, GroundingExample):  # a grounding row keeps zeros: no STAR bias
+                dist = np.asarray(ex.prompt.node_distances, dtype=np.float32)  # (N_b, N_b)
+                node_distances[b, : dist.shape[0], : dist.shape[1]] = torch.from_numpy(dist)
+            images.extend(self.images(ex))
         pixel_values = self.processor.image_processor(images)  # (N, 3, S, S)
         if pixel_values.shape[0] != len(images):
             raise ValueError(f"image processor returned {pixel_values.shape[0]} images for {len(images)} inputs")

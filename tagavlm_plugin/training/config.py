@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from ..config_utils import ConfigError
+from ..grounding import GroundingConfig
 from ..image_stores import ImageStoreConfig
 from ..prompt import PromptConfig
 
@@ -73,11 +74,15 @@ class DataSection:
 
     train: list[Path] = field(default_factory=list)
     """SAP sample folders (each with ``manifest.json`` and ``samples.jsonl``) or ``.jsonl`` files;
-    concatenated in the given order before shuffling."""
+    concatenated in the given order before shuffling. Navigation and grounding samples (REVERIE
+    builds) train alike: the same loss on the answer tokens."""
     image_store: ImageStoreConfig = field(default_factory=ImageStoreConfig)
     """Where node images come from (same section as the evaluation configs)."""
     prompt: PromptConfig = field(default_factory=PromptConfig)
     """Prompt variant; must match the one used at evaluation (the prompt builder is shared)."""
+    grounding: GroundingConfig = field(default_factory=GroundingConfig)
+    """The grounding prompt of grounding samples (``build-sap --dataset reverie``); must match the
+    agent's at evaluation (``tagavlm_plugin.grounding``)."""
     max_length: int = 16384
     """Longest tokenised sample (visual tokens included); a longer sample is an error, not a silent
     truncation, since cutting the answer away would train on nothing."""

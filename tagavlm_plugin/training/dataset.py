@@ -4,7 +4,10 @@
 its prompt with :func:`~tagavlm_plugin.prompt.build_prompt` — the function the agent calls at
 inference — so the training text is byte-identical to the evaluation text for the same map and
 prompt config. The answer is :meth:`NavPrompt.answer_text` (``<node>i</node>`` or ``<stop>``
-followed by ``<|im_end|>``).
+followed by ``<|im_end|>``). A grounding sample (REVERIE) becomes a :class:`GroundingExample`: the
+prompt of :func:`~tagavlm_plugin.grounding.build_grounding_prompt` (what the agent's grounding step
+builds) over the sample's object crops, and the answer :meth:`GroundingPrompt.answer_text` of the
+target (``<obj>k</obj><|im_end|>``).
 
 :class:`GlobalBatchPlan` fixes which samples form every optimizer step, independently of how many
 processes share the step: the sample stream is a fresh permutation per epoch (seeded by
@@ -23,9 +26,10 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from ..grounding import GroundingConfig, GroundingPrompt, build_grounding_prompt
 from ..prompt import NavPrompt, PromptConfig, build_prompt
 from ..topo_map import TopoMap
-from .samples import SapSample, line_spans, sample_files
+from .samples import GroundingSample, Sample, SapSample, line_spans, parse_sample, sample_files
 
 
 @dataclass(frozen=True)
@@ -38,18 +42,45 @@ class SapExample:
     scan: str
     sample: SapSample
 
+    @property
+    def num_images(self) -> int:
+        """Images of the prompt: one per map node."""
+        return len(self.prompt.nodes)
+
+
+@dataclass(frozen=True)
+class GroundingExample:
+    """One grounding sample rendered as text: the prompt over its object crops and the answer."""
+
+    prompt: GroundingPrompt
+    answer: str
+    """``<obj>k</obj><|im_end|>`` naming the target."""
+    scan: str
+    sample: GroundingSample
+
+    @property
+    def num_images(self) -> int:
+        """Images of the prompt: one crop per candidate object."""
+        return len(self.prompt.objects)
+
+
+Example = SapExample | GroundingExample
+"""What :class:`SapDataset` yields."""
+
 
 class SapDataset(torch.utils.data.Dataset):
     """Map-style dataset over one or more ``samples.jsonl`` files (concatenated in order).
 
     Lines are read on demand with ``os.pread`` (thread-safe, so loader threads can share it);
-    the index holds two integers per sample.
+    the index holds two integers per sample. Navigation and grounding samples are indexed alike.
     """
 
-    def __init__(self, paths: Sequence[str | os.PathLike], prompt_config: PromptConfig | None = None) -> None:
+    def __init__(self, paths: Sequence[str | os.PathLike], prompt_config: PromptConfig | None = None,
+                 grounding_config: GroundingConfig | None = None) -> None:
         if not paths:
             raise ValueError("SapDataset: give at least one SAP sample folder or .jsonl file")
         self.prompt_config = prompt_config or PromptConfig()
+        self.grounding_config = grounding_config or GroundingConfig()
         self.files: list[Path] = [sample_files(p) for p in paths]
         file_ids, offsets, lengths = [], [], []
         for i, file in enumerate(self.files):
@@ -73,22 +104,26 @@ class SapDataset(torch.utils.data.Dataset):
             fd = self._fds[file_id] = os.open(self.files[file_id], os.O_RDONLY)
         return fd
 
-    def sample(self, index: int) -> SapSample:
+    def sample(self, index: int) -> Sample:
         """The raw sample ``index`` (IndexError outside ``0..len-1``)."""
         if not 0 <= index < len(self):
             raise IndexError(f"SapDataset index {index} outside 0..{len(self) - 1}")
         file_id = int(self._file_ids[index])
         raw = os.pread(self._fd(file_id), int(self._lengths[index]), int(self._offsets[index]))
-        return SapSample.from_json(raw.decode("utf-8"), f"{self.files[file_id]} (sample {index})")
+        return parse_sample(raw.decode("utf-8"), f"{self.files[file_id]} (sample {index})")
 
-    def __getitem__(self, index: int) -> SapExample:
+    def __getitem__(self, index: int) -> Example:
         return self.render(self.sample(index))
 
-    def render(self, sample: SapSample, instruction: str | None = None) -> SapExample:
+    def render(self, sample: Sample, instruction: str | None = None) -> Example:
         """``sample`` as prompt and answer with this dataset's prompt config; ``instruction``, when
         given, replaces the sample's own (the map, node order and answer stay the same)."""
-        topo = TopoMap.from_dict(sample.graph)
         text = sample.instruction if instruction is None else instruction
+        if isinstance(sample, GroundingSample):
+            prompt = build_grounding_prompt(text, sample.crops(), self.grounding_config)
+            return GroundingExample(prompt=prompt, answer=prompt.answer_text(sample.target_obj_id), scan=sample.scan,
+                                    sample=sample)
+        topo = TopoMap.from_dict(sample.graph)
         prompt = build_prompt(text, topo, self.prompt_config)
         if prompt.viewpoints != sample.node_order:
             raise ValueError(

@@ -8,7 +8,8 @@ A torchtune-style recipe (fixed phases, no inheritance) on top of ``accelerate``
 (single process, DDP, FSDP, DeepSpeed ZeRO-2) comes from the config or the launcher; the recipe
 owns only what is specific to SAP:
 
-* **Loss.** Cross-entropy on the answer tokens and the closing ``<|im_end|>``, normalised by the
+* **Loss.** Cross-entropy on the answer tokens and the closing ``<|im_end|>`` (a node or stop of a
+  navigation sample, an ``<obj>k</obj>`` of a grounding sample: both kinds alike), normalised by the
   number of supervised tokens of the *whole effective batch* (all micro-batches, all processes).
   Each process scales its summed loss by ``world × accumulation / global_tokens``; accelerate
   divides by the accumulation steps and DDP/FSDP/ZeRO average over processes, so the gradient is
@@ -366,7 +367,7 @@ class SapRecipe:
         self.model, self.optimizer, self.scheduler = acc.prepare(model, optimizer, scheduler)
         self.model_config = model.config
 
-        self.dataset = SapDataset(cfg.data.train, cfg.data.prompt)
+        self.dataset = SapDataset(cfg.data.train, cfg.data.prompt, cfg.data.grounding)
         self.plan = GlobalBatchPlan(
             num_samples=len(self.dataset),
             effective_batch_size=cfg.batch.effective_batch_size,
