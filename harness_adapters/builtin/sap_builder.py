@@ -410,6 +410,11 @@ def build_sap(config: SapBuildConfig, output: str | os.PathLike,
     t0 = time.perf_counter()
     # every source (and a grounding dataset's boxes) read and validated before anything is written
     loaded = [(_source_episodes(s), _source_boxes(s), s) for s in config.sources]
+    for (episodes, _), _, source in loaded:
+        short = next((ep for ep in episodes if len(ep["path"]) < 2), None)
+        if short is not None:  # refused before the output folder is made
+            raise ValueError(f"{source.annotations}: instruction {short['instr_id']}: ground-truth path has "
+                             f"{len(short['path'])} viewpoint(s); SAP needs full paths (a test split has none)")
     with open_run_folder(output, RUN_KIND, (MANIFEST_FILENAME, SAMPLES_FILENAME)) as folder:
         return _build_into(config, folder.path, loaded, progress, t0)
 

@@ -222,3 +222,7 @@ def test_unknown_dataset_is_a_one_line_error_naming_the_field(data_dir, tmp_path
     err = capsys.readouterr().err
     assert err.startswith("tagavlm build-sap: error: unknown R4R split 'val_seen'") and err.count("\n") == 1
     assert not out.exists()
+    assert tagavlm_main(["build-sap", "--data-dir", str(data_dir), "--split", "test", "--output", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "R2R_test.json: instruction " in err and "SAP needs full paths" in err and err.count("\n") == 1
+    assert not out.exists()  # refused before the output folder is made
