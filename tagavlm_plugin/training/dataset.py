@@ -120,7 +120,9 @@ class SapDataset(torch.utils.data.Dataset):
         given, replaces the sample's own (the map, node order and answer stay the same)."""
         text = sample.instruction if instruction is None else instruction
         if isinstance(sample, GroundingSample):
-            prompt = build_grounding_prompt(text, sample.crops(), self.grounding_config)
+            # the agent's grounding step normalises the instruction as its navigation prompt does
+            prompt = build_grounding_prompt(text, sample.crops(), self.grounding_config,
+                                            normalise=self.prompt_config.normalise_instruction)
             return GroundingExample(prompt=prompt, answer=prompt.answer_text(sample.target_obj_id), scan=sample.scan,
                                     sample=sample)
         topo = TopoMap.from_dict(sample.graph)
