@@ -50,4 +50,6 @@ def test_r2r_losses_are_the_recorded_ones(tmp_path, sap_dir, views_dir, tokenize
     cfg = from_dict(TrainConfig, train_config_dict(tmp_path / "run", sap_dir, views_dir, tokenizer_dir))
     train_to_end(cfg)
     losses = [m["loss"] for m in read_metrics(tmp_path / "run")]
-    assert losses == R2R_LOSSES
+    # Within 1e-4 relative, not bit for bit: another CPU's kernels may round float32 differently, while
+    # any change to what R2R samples train on moves these losses by far more.
+    assert losses == pytest.approx(R2R_LOSSES, rel=1e-4)
