@@ -14,6 +14,13 @@ agent config), ``--tagavlm_set key=value ...`` (overrides of its agent options) 
 they do not declare, so each option is read from ``args`` when the harness's parser declares it and
 from the command line (``sys.argv``) otherwise (:func:`tagavlm_options`).
 
+Grounding tasks (DUET's ``reverie/main_nav_obj.py``): an observation with DUET's ``obj_ids`` (the
+objects visible from the viewpoint) gets ``obj_sightings`` (``{obj_id: [[view_index, [x, y, w, h]],
+...]}``) read from REVERIE's ``BBoxes.json`` (``--tagavlm_boxes FILE``, else DUET's
+``{args.anno_dir}/BBoxes.json``), so the typed ``Observation.objects`` exist; each result then carries
+DUET's ``pred_objid`` (the agent's object id, a string, or ``None``: DUET's eval compares
+``str(pred_objid) == str(gt_objid)``, so ``None`` never grounds).
+
 DUET's ``main_nav`` builds the agent once, with the *train* env, and then assigns ``agent.env`` per
 split. An agent built by name from the registry therefore gets a live view of the adapter's env
 (:class:`CurrentEnv`): every lookup in ``env.shortest_paths`` (or any other mapping or method of the
@@ -28,12 +35,14 @@ import argparse
 import logging
 import sys
 from collections.abc import Callable, Iterator, Mapping
+from pathlib import Path
 from types import SimpleNamespace
 from typing import Any, Sequence, Union
 
 from tagavlm_plugin.agent_api import Action, Episode, NavAgent
 from tagavlm_plugin.config_utils import ConfigError, read_agent_options
 from tagavlm_plugin.constants import MAX_DECISIONS
+from tagavlm_plugin.errors import DataFileError
 
 from .loop import EpisodeRecord, Harness, run_batch
 
@@ -45,6 +54,16 @@ TAGAVLM_OVERRIDES_ARG = "tagavlm_set"
 """``args`` attribute holding ``key=value`` overrides applied to that YAML's agent options."""
 TAGAVLM_AGENT_ARG = "tagavlm_agent"
 """``args`` attribute naming the registry agent to run (``tagavlm``, ``shortest``, ``random``, ``stop``)."""
+TAGAVLM_BOXES_ARG = "tagavlm_boxes"
+"""``args`` attribute holding REVERIE's ``BBoxes.json`` (default: ``{args.anno_dir}/BBoxes.json``, as DUET)."""
+ANNO_DIR_ARG = "anno_dir"
+"""DUET's annotation folder (``{root_dir}/REVERIE/annotations``, ``reverie/parser.py``), which holds ``BBoxes.json``."""
+OBJ_IDS_KEY = "obj_ids"
+"""DUET's REVERIE observation key: ids of the objects visible from the viewpoint."""
+OBJ_SIGHTINGS_KEY = "obj_sightings"
+"""Ours: ``{obj_id: [[view_index, [x, y, w, h]], ...]}`` for the ``obj_ids`` (boxes in 640 x 480 view pixels)."""
+PRED_OBJID_KEY = "pred_objid"
+"""DUET's REVERIE result key (``reverie/agent_base.py`` ``get_results``; read by ``eval_metrics``)."""
 DEFAULT_AGENT = "tagavlm"
 MAX_ACTION_LEN_ARG = "max_action_len"
 """DUET's decision-budget argument."""
@@ -64,18 +83,20 @@ def tagavlm_options_parser() -> argparse.ArgumentParser:
                         help="overrides of the agent options, e.g. decode=generate")
     parser.add_argument(f"--{TAGAVLM_AGENT_ARG}", default=None, metavar="NAME",
                         help=f"registry agent to run (default {DEFAULT_AGENT})")
+    parser.add_argument(f"--{TAGAVLM_BOXES_ARG}", default=None, metavar="FILE",
+                        help=f"REVERIE's BBoxes.json (default: {{args.{ANNO_DIR_ARG}}}/BBoxes.json, as DUET)")
     return parser
 
 
 def tagavlm_options(args: Any, argv: Sequence[str] | None = None) -> SimpleNamespace:
-    """``tagavlm_config``, ``tagavlm_set`` and ``tagavlm_agent`` for this run.
+    """``tagavlm_config``, ``tagavlm_set``, ``tagavlm_agent`` and ``tagavlm_boxes`` for this run.
 
     Each comes from ``args`` when the harness's parser declares it (the attribute exists), else
     from ``argv`` (default ``sys.argv[1:]``): DUET's and MapGPT's parsers drop unknown flags.
     """
     parsed = None
     values = {}
-    for name in (TAGAVLM_CONFIG_ARG, TAGAVLM_OVERRIDES_ARG, TAGAVLM_AGENT_ARG):
+    for name in (TAGAVLM_CONFIG_ARG, TAGAVLM_OVERRIDES_ARG, TAGAVLM_AGENT_ARG, TAGAVLM_BOXES_ARG):
         if hasattr(args, name):
             values[name] = getattr(args, name)
             continue
@@ -198,6 +219,7 @@ class HarnessNavAgent(Harness):
         self.results: dict[str, dict[str, Any]] = {}
         self.feedback = "argmax"
         self.losses: list[float] = []
+        self._object_boxes: Any = None
 
     # --- DUET's evaluation entry points -------------------------------------------------------
 
@@ -231,10 +253,13 @@ class HarnessNavAgent(Harness):
                 return
 
     def get_results(self, detailed_output: bool = False) -> list[dict[str, Any]]:
-        """``[{'instr_id', 'trajectory': [[start_vp], [vps of decision 1], ...]}]`` for ``env.eval_metrics``."""
+        """``[{'instr_id', 'trajectory': [[start_vp], [vps of decision 1], ...]}]`` for ``env.eval_metrics``;
+        on a grounding task (REVERIE) also DUET's ``pred_objid`` (an object id string, or ``None``)."""
         out = []
         for instr_id, traj in self.results.items():
             item = {"instr_id": instr_id, "trajectory": traj["path"]}
+            if PRED_OBJID_KEY in traj:
+                item[PRED_OBJID_KEY] = traj[PRED_OBJID_KEY]
             if detailed_output:
                 item["details"] = traj["details"]
             out.append(item)
@@ -261,11 +286,68 @@ class HarnessNavAgent(Harness):
         scores per decision) and ``a_t`` (MapGPT's per-decision option, see
         :attr:`~harness_adapters.loop.EpisodeRecord.options`).
         """
+        obs = [self.with_object_sightings(ob) for ob in obs]
+        grounding = [OBJ_IDS_KEY in ob for ob in obs]
         self._first_obs = obs
         records = run_batch(self, self.agent, self.max_decisions)
-        return [{"instr_id": r.instr_id, "path": r.trajectory,
-                 "details": {"scores": [{k: float(v) for k, v in s.items()} for s in r.scores if s is not None]},
-                 "a_t": r.options} for r in records]
+        out = []
+        for record, grounds in zip(records, grounding):
+            scores = [{k: float(v) for k, v in s.items()} for s in record.scores if s is not None]
+            traj = {"instr_id": record.instr_id, "path": record.trajectory, "details": {"scores": scores},
+                    "a_t": record.options}
+            if grounds:
+                traj[PRED_OBJID_KEY] = record.pred_obj_id
+            out.append(traj)
+        return out
+
+    # --- REVERIE's objects ----------------------------------------------------------------------
+
+    def boxes_file(self) -> Path:
+        """REVERIE's ``BBoxes.json``: ``--tagavlm_boxes``, else ``{args.anno_dir}/BBoxes.json`` (DUET's)."""
+        from harness_adapters.datasets.reverie import BBOXES_FILE
+
+        explicit = getattr(tagavlm_options(self.args), TAGAVLM_BOXES_ARG)
+        if explicit:
+            return Path(explicit)
+        anno_dir = getattr(self.args, ANNO_DIR_ARG, None)
+        if not anno_dir:
+            raise ConfigError(f"the env's observations carry {OBJ_IDS_KEY!r} (a REVERIE env) but there is no "
+                              f"args.{ANNO_DIR_ARG} to find {BBOXES_FILE} in: pass --{TAGAVLM_BOXES_ARG} "
+                              f"/path/to/{BBOXES_FILE}")
+        return Path(anno_dir) / BBOXES_FILE
+
+    def object_boxes(self) -> Any:
+        """The boxes file's :class:`~harness_adapters.datasets.reverie.ObjectBoxes`, read (and validated) once."""
+        if self._object_boxes is None:
+            from harness_adapters.datasets.reverie import load_object_boxes
+
+            path = self.boxes_file()
+            if not path.is_file():
+                where = (f"--{TAGAVLM_BOXES_ARG}" if getattr(tagavlm_options(self.args), TAGAVLM_BOXES_ARG) else
+                         f"args.{ANNO_DIR_ARG}, as DUET's main_nav_obj reads it; or pass --{TAGAVLM_BOXES_ARG} FILE")
+                raise ConfigError(f"REVERIE object boxes not found: {path} (from {where})")
+            self._object_boxes = load_object_boxes(path)
+        return self._object_boxes
+
+    def with_object_sightings(self, ob: Any) -> Any:
+        """``ob`` with ``obj_sightings`` for its ``obj_ids`` (a copy; ``ob`` itself when it has no
+        ``obj_ids`` or already has sightings). The ids become strings, as ``BBoxes.json`` keys them; an id
+        the boxes do not show from that viewpoint is a :class:`DataFileError` naming the file and the id."""
+        if not isinstance(ob, Mapping) or OBJ_IDS_KEY not in ob or OBJ_SIGHTINGS_KEY in ob:
+            return ob
+        boxes = self.object_boxes()
+        visible = boxes.visible(ob["scan"], ob["viewpoint"])
+        ids = [_object_id(x) for x in ob[OBJ_IDS_KEY]]
+        sightings = {}
+        for obj_id in ids:
+            obj = visible.get(obj_id)
+            if obj is None:
+                raise DataFileError(
+                    f"{boxes.source}: object {obj_id} of observation {ob.get('instr_id', '?')} (scan {ob['scan']}, "
+                    f"viewpoint {ob['viewpoint']}) is not visible there in the boxes file "
+                    f"(visible: {', '.join(visible) or 'none'})")
+            sightings[obj_id] = [[s.view_index, list(s.box)] for s in obj.sightings]
+        return {**ob, OBJ_IDS_KEY: ids, OBJ_SIGHTINGS_KEY: sightings}
 
     # --- the loop's Harness -------------------------------------------------------------------
 
@@ -275,11 +357,20 @@ class HarnessNavAgent(Harness):
 
     def observe(self, active: Sequence[int]) -> list[dict]:
         obs = self.env._get_obs()
-        return [obs[i] for i in active]
+        return [self.with_object_sightings(obs[i]) for i in active]
 
     @abc.abstractmethod
     def move(self, i: int, ob: dict, action: Action, record: EpisodeRecord) -> None:
         """Move batch element ``i`` along ``action.path`` (every hop an observed edge) in the simulator."""
+
+
+def _object_id(value: Any) -> str:
+    """An object id as ``BBoxes.json`` keys it: DUET's feature files may hold ints or bytes."""
+    if isinstance(value, bytes):
+        return value.decode()
+    if isinstance(value, float) and value.is_integer():
+        return str(int(value))
+    return str(value)
 
 
 def build_tagavlm_from_args(args: Any) -> NavAgent:
