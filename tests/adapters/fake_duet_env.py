@@ -350,3 +350,167 @@ class FrontierAgent(NavAgent):
             path.append(node)
             node = parent[node]
         return path[::-1]
+
+
+# --- REVERIE: DUET's ``reverie/env.py`` ``ReverieObjectNavBatch`` surface ------------------------------
+
+VIEW_W, VIEW_H = 640, 480
+
+
+def make_boxes(graphs: dict[str, nx.Graph], seed: int = 0, objects_per_scan: int = 5) -> dict[str, dict]:
+    """A ``BBoxes.json``-shaped dict: each object seen from its home viewpoint and some neighbours
+    (1-3 views each, boxes inside 640 x 480), one object per scan listed but visible nowhere, and
+    viewpoints that see no object at all (no key, or an empty entry, as the real file has both)."""
+    rng = random.Random(seed)
+    boxes: dict[str, dict] = {}
+    for s, scan in enumerate(sorted(graphs)):
+        g = graphs[scan]
+        nodes = sorted(g)
+        for k in range(objects_per_scan):
+            obj_id = str(100 * (s + 1) + k)
+            home = rng.choice(nodes)
+            seen_from = [home] + [n for n in sorted(g.neighbors(home)) if rng.random() < 0.5]
+            for vp in seen_from:
+                views = sorted(rng.sample(range(NUM_VIEWS), rng.randint(1, 3)))
+                bbox = []
+                for _ in views:
+                    w, h = rng.randint(10, 300), rng.randint(10, 200)
+                    bbox.append([rng.randint(0, VIEW_W - w), rng.randint(0, VIEW_H - h), w, h])
+                boxes.setdefault(f"{scan}_{vp}", {})[obj_id] = {"name": f"thing {obj_id}", "visible_pos": views,
+                                                                "bbox2d": bbox}
+        hidden = rng.choice(nodes)
+        boxes.setdefault(f"{scan}_{hidden}", {})[str(100 * (s + 1) + 99)] = {"name": "hidden", "visible_pos": [],
+                                                                               "bbox2d": []}
+        boxes.setdefault(f"{scan}_{nodes[-1]}", {})
+    return boxes
+
+
+def obj2vps(boxes: dict[str, dict]) -> dict[str, list[str]]:
+    """DUET's ``load_obj2vps``: ``{scan_objid: [viewpoints where it is visible]}``, in file order."""
+    out: dict[str, list[str]] = {}
+    for key, objects in boxes.items():
+        scan, vp = key.split("_")
+        for obj_id, info in objects.items():
+            if info["visible_pos"]:
+                out.setdefault(f"{scan}_{obj_id}", []).append(vp)
+    return out
+
+
+class FakeReverieEnv(FakeDuetEnv):
+    """DUET's REVERIE env: observations add ``obj_ids`` (the objects its feature file lists at the
+    viewpoint: here every visible one, in ``obj_id_type``), privileged ``gt_obj_id`` (the annotation's
+    int), ``gt_end_vps`` and ``distance`` to the nearest of them; ``eval_metrics`` is a replica of its
+    ``eval_metrics`` / ``_eval_item`` (``pred_objid`` read with ``item.get``, compared as ``str``)."""
+
+    def __init__(self, batch_size: int = 4, n_episodes: int = 10, seed: int = 0, strip_privileged: bool = False,
+                 obj_id_type: type = str, scan_prefix: str = "rscan", name: str = "val_unseen") -> None:
+        # Viewpoint ids without '_': BBoxes.json keys are '{scan}_{vp}', split on '_' (DUET's load_obj2vps).
+        super().__init__(batch_size, 0, seed, strip_privileged, None, scan_prefix, name)
+        self.graphs = {s: nx.relabel_nodes(g, {n: n.replace("_", "x") for n in g}) for s, g in self.graphs.items()}
+        self.env = FakeEnvBatch(self.graphs, batch_size)
+        self.shortest_paths = {s: dict(nx.all_pairs_dijkstra_path(g)) for s, g in self.graphs.items()}
+        self.shortest_distances = {s: dict(nx.all_pairs_dijkstra_path_length(g)) for s, g in self.graphs.items()}
+        self.boxes = make_boxes(self.graphs, seed)
+        self.obj2vps = obj2vps(self.boxes)
+        self.obj_id_type = obj_id_type
+        rng = random.Random(seed + 1)
+        targets = sorted(self.obj2vps)
+        self.data = []
+        for k in range(n_episodes):
+            scan_obj = targets[k % len(targets)]
+            scan, obj_id = scan_obj.split("_")
+            goal = self.obj2vps[scan_obj][0]
+            start = rng.choice([vp for vp in sorted(self.graphs[scan]) if vp not in self.obj2vps[scan_obj]])
+            path = nx.shortest_path(self.graphs[scan], start, goal, weight="weight")
+            item = {"instr_id": f"{200 + k}_{obj_id}_0", "path_id": 200 + k, "scan": scan, "path": path,
+                    "objId": int(obj_id), "heading": rng.randrange(VIEWS_PER_ROW) * VIEW_STEP_RAD,
+                    "instruction": f"find the {obj_id} near {goal[-4:]} number {k}"}
+            item["end_vps"] = self.obj2vps[scan_obj]
+            self.data.append(item)
+        self.gt_trajs = {x["instr_id"]: (x["scan"], x["path"], x["objId"]) for x in self.data}
+
+    def write_boxes(self, path) -> str:
+        import json
+
+        with open(path, "w", encoding="utf-8") as f:
+            json.dump(self.boxes, f)
+        return str(path)
+
+    def visible_ids(self, scan: str, vp: str) -> list[str]:
+        return [o for o, info in self.boxes.get(f"{scan}_{vp}", {}).items() if info["visible_pos"]]
+
+    def _get_obs(self) -> list[dict]:
+        obs = []
+        for ob, item in zip(super()._get_obs(), self.batch):
+            scan, vp = ob["scan"], ob["viewpoint"]
+            ob["obj_ids"] = [self.obj_id_type(o) for o in self.visible_ids(scan, vp)]
+            if not self.strip_privileged:
+                ob["gt_end_vps"] = item["end_vps"]
+                ob["gt_obj_id"] = item["objId"]
+                ob["distance"] = min(self.shortest_distances[scan][vp][g] for g in item["end_vps"])
+            obs.append(ob)
+        return obs
+
+    def eval_metrics(self, preds: list[dict]) -> tuple[dict[str, float], dict[str, list]]:
+        return duet_reverie_eval_metrics(preds, self.gt_trajs, self.obj2vps, self.shortest_distances)
+
+
+def duet_reverie_eval_metrics(preds: list[dict], gt_trajs: dict, obj2vps: dict[str, list[str]],
+                              shortest_distances: dict) -> tuple[dict[str, float], dict[str, list]]:
+    """A replica of DUET's REVERIE ``eval_metrics`` / ``_eval_item``: ``gt_trajs`` = ``{instr_id: (scan,
+    path, objId)}``; ``pred_objid`` read with ``item.get`` (absent = None) and compared as ``str``."""
+    metrics: dict[str, list] = {}
+    for p in preds:
+        scan, gt_path, gt_objid = gt_trajs[p["instr_id"]]
+        dist = shortest_distances[scan]
+        path = [vp for hop in p["trajectory"] for vp in hop]
+        assert gt_path[0] == path[0]
+        length = sum(dist[a][b] for a, b in zip(path[:-1], path[1:]))
+        gt_length = sum(dist[a][b] for a, b in zip(gt_path[:-1], gt_path[1:]))
+        goals = set(obj2vps[f"{scan}_{gt_objid}"])
+        weight = gt_length / max(length, gt_length, 0.01)
+        success = float(path[-1] in goals)
+        rgs = str(p.get("pred_objid", None)) == str(gt_objid)
+        scores = {"action_steps": len(p["trajectory"]) - 1, "trajectory_steps": len(path) - 1,
+                  "trajectory_lengths": length, "success": success,
+                  "oracle_success": float(any(x in goals for x in path)), "spl": success * weight,
+                  "rgs": rgs, "rgspl": rgs * weight}
+        for key, value in scores.items():
+            metrics.setdefault(key, []).append(value)
+        metrics.setdefault("instr_id", []).append(p["instr_id"])
+
+    def mean(key: str) -> float:
+        values = metrics.get(key, [])
+        return sum(values) / len(values) if values else float("nan")
+
+    avg = {"action_steps": mean("action_steps"), "steps": mean("trajectory_steps"),
+           "lengths": mean("trajectory_lengths"), "sr": 100 * mean("success"),
+           "oracle_sr": 100 * mean("oracle_success"), "spl": 100 * mean("spl"), "rgs": 100 * mean("rgs"),
+           "rgspl": 100 * mean("rgspl")}
+    return avg, metrics
+
+
+class LargestObjectFrontier(FrontierAgent):
+    """:class:`FrontierAgent` that grounds: the visible object whose largest box is largest (first on ties)."""
+
+    name = "frontier_grounding"
+    grounds_objects = True
+
+    def ground_batch(self, observations, indices=None):
+        out = []
+        for ob in observations:
+            best = max(ob.objects, key=lambda o: (lambda b: b[2] * b[3])(o.largest()[1]), default=None)
+            out.append(None if best is None else best.obj_id)
+        return out
+
+
+def largest_object(boxes: dict[str, dict], scan: str, vp: str) -> str | None:
+    """:class:`LargestObjectFrontier`'s answer at ``vp``, computed from the boxes dict directly."""
+    best, best_area = None, -1.0
+    for obj_id, info in boxes.get(f"{scan}_{vp}", {}).items():
+        if not info["visible_pos"]:
+            continue
+        area = max(w * h for _, _, w, h in info["bbox2d"])
+        if area > best_area:
+            best, best_area = obj_id, area
+    return best
