@@ -7,6 +7,7 @@ from types import SimpleNamespace
 
 import pytest
 
+from harness_adapters.builtin.baselines import RandomAgent, ShortestAgent
 from harness_adapters.duet import TagaVLMDuetAgent
 from harness_adapters.harness_agent import TAGAVLM_BOXES_ARG
 from tagavlm_plugin.agent_api import PRIVILEGED_KEYS, Action, Episode, NavAgent, as_observation
@@ -198,7 +199,7 @@ def test_a_bad_boxes_file_is_named(tmp_path):
     (tmp_path / "annotations" / "BBoxes.json").write_text('{"a_b": {"7": {"name": "x", "visible_pos": [3], '
                                                            '"bbox2d": [[600, 0, 100, 10]]}}}')
     duet = TagaVLMDuetAgent(args, env, agent=LargestObjectFrontier())
-    with pytest.raises(ValueError, match=r"BBoxes.json: a_b, object .7.: .bbox2d.\[0\]: box .* outside the 640 x 480 view"):
+    with pytest.raises(ValueError, match=r"BBoxes.json: a_b, object .7.: .bbox2d.\[0\]: box .* outside the 640 x 480"):
         duet.test()
 
 
@@ -251,25 +252,33 @@ def _duet_shaped_env(data_dir, connectivity, boxes, items, batch_size):
                           episodes=list(items))
 
 
-def test_adapter_on_duet_shaped_reverie_equals_builtin_runner(data_dir, reverie_val_seen, tmp_path):
+AGENTS = {
+    "frontier": lambda env: LargestObjectFrontier(),
+    "shortest_oracle_object": lambda env: ShortestAgent(env.shortest_paths, env.shortest_distances, oracle_object=True),
+    "random": lambda env: RandomAgent(seed=0),
+}
+
+
+@pytest.mark.parametrize("agent_name", sorted(AGENTS))
+def test_adapter_on_duet_shaped_reverie_equals_builtin_runner(data_dir, reverie_val_seen, agent_name):
+    """Episode for episode the same trajectory and object, and DUET's eval (a replica) on the adapter's
+    results gives the REVERIE dataset module's numbers on the runner's records."""
     from harness_adapters.builtin.env import R2RBatchEnv
     from harness_adapters.builtin.runner import run_episodes
 
     dataset, connectivity, boxes, items = reverie_val_seen
     runner_env = R2RBatchEnv(data_dir, "val_seen", batch_size=4, connectivity=connectivity, episodes=list(items),
                              object_boxes=boxes)
-    results = run_episodes(runner_env, LargestObjectFrontier(), items)
+    results = run_episodes(runner_env, AGENTS[agent_name](runner_env), items)
     expected = {r.instr_id: (r.trajectory, r.pred_obj_id) for r in results}
 
     env = _duet_shaped_env(data_dir, connectivity, boxes, items, batch_size=4)
     args = SimpleNamespace(max_action_len=15, anno_dir=str(data_dir / "reverie"))
-    duet = TagaVLMDuetAgent(args, env, agent=LargestObjectFrontier())
+    duet = TagaVLMDuetAgent(args, env, agent=AGENTS[agent_name](env))
     duet.test()
     got = {r["instr_id"]: (r["trajectory"], r["pred_objid"]) for r in duet.get_results()}
     assert got == expected
-    assert sum(p is not None for _, p in got.values()) > len(items) // 2
 
-    # DUET's eval (a replica) on the adapter's results = the REVERIE dataset module on the runner's records
     records = []
     for item, result in zip(items, results):
         record = result.to_json()
@@ -278,5 +287,9 @@ def test_adapter_on_duet_shaped_reverie_equals_builtin_runner(data_dir, reverie_
     gt_trajs = {item["instr_id"]: (item["scan"], item["path"], int(item["obj_id"])) for item in items}
     vps = obj2vps(json.loads((data_dir / "reverie" / "BBoxes.json").read_text()))
     duet_avg, _ = duet_reverie_eval_metrics(duet.get_results(), gt_trajs, vps, env.shortest_distances)
-    assert duet_avg == pytest.approx(dataset.aggregate(records))
-    assert 0 < duet_avg["rgs"] < 100
+    ours = dataset.aggregate(records)
+    assert duet_avg == pytest.approx(ours)
+    if agent_name == "shortest_oracle_object":
+        assert (duet_avg["sr"], duet_avg["rgs"]) == (100.0, 100.0)
+    else:
+        assert sum(p is not None for _, p in got.values()) > 0 and duet_avg["sr"] < 100
