@@ -62,6 +62,8 @@ OBJ_IDS_KEY = "obj_ids"
 """DUET's REVERIE observation key: ids of the objects visible from the viewpoint."""
 OBJ_SIGHTINGS_KEY = "obj_sightings"
 """Ours: ``{obj_id: [[view_index, [x, y, w, h]], ...]}`` for the ``obj_ids`` (boxes in 640 x 480 view pixels)."""
+GT_OBJ_ID_KEY, GT_END_VPS_KEY = "gt_obj_id", "gt_end_vps"
+"""DUET's privileged REVERIE keys: the target object (``None`` on the test split) and its viewpoints."""
 PRED_OBJID_KEY = "pred_objid"
 """DUET's REVERIE result key (``reverie/agent_base.py`` ``get_results``; read by ``eval_metrics``)."""
 DEFAULT_AGENT = "tagavlm"
@@ -332,9 +334,15 @@ class HarnessNavAgent(Harness):
     def with_object_sightings(self, ob: Any) -> Any:
         """``ob`` with ``obj_sightings`` for its ``obj_ids`` (a copy; ``ob`` itself when it has no
         ``obj_ids`` or already has sightings). The ids become strings, as ``BBoxes.json`` keys them; an id
-        the boxes do not show from that viewpoint is a :class:`DataFileError` naming the file and the id."""
+        the boxes do not show from that viewpoint is a :class:`DataFileError` naming the file and the id.
+
+        DUET's test split marks "no target" with ``gt_obj_id`` None and ``gt_end_vps`` ``[]``; both are
+        dropped, as the built-in env has neither there (an oracle then finds no goal list to walk to, and
+        stops at the start as it does on R2R's test split, instead of refusing an empty one)."""
         if not isinstance(ob, Mapping) or OBJ_IDS_KEY not in ob or OBJ_SIGHTINGS_KEY in ob:
             return ob
+        if ob.get(GT_OBJ_ID_KEY, 0) is None:
+            ob = {k: v for k, v in ob.items() if k not in (GT_OBJ_ID_KEY, GT_END_VPS_KEY)}
         boxes = self.object_boxes()
         visible = boxes.visible(ob["scan"], ob["viewpoint"])
         ids = [_object_id(x) for x in ob[OBJ_IDS_KEY]]

@@ -403,7 +403,8 @@ class FakeReverieEnv(FakeDuetEnv):
     ``eval_metrics`` / ``_eval_item`` (``pred_objid`` read with ``item.get``, compared as ``str``)."""
 
     def __init__(self, batch_size: int = 4, n_episodes: int = 10, seed: int = 0, strip_privileged: bool = False,
-                 obj_id_type: type = str, scan_prefix: str = "rscan", name: str = "val_unseen") -> None:
+                 obj_id_type: type = str, scan_prefix: str = "rscan", name: str = "val_unseen",
+                 test_split: bool = False) -> None:
         # Viewpoint ids without '_': BBoxes.json keys are '{scan}_{vp}', split on '_' (DUET's load_obj2vps).
         super().__init__(batch_size, 0, seed, strip_privileged, None, scan_prefix, name)
         self.graphs = {s: nx.relabel_nodes(g, {n: n.replace("_", "x") for n in g}) for s, g in self.graphs.items()}
@@ -426,8 +427,12 @@ class FakeReverieEnv(FakeDuetEnv):
                     "objId": int(obj_id), "heading": rng.randrange(VIEWS_PER_ROW) * VIEW_STEP_RAD,
                     "instruction": f"find the {obj_id} near {goal[-4:]} number {k}"}
             item["end_vps"] = self.obj2vps[scan_obj]
+            if test_split:  # DUET's construct_instrs for a test item: id '{id}_{j}', objId None, no end_vps
+                item.update(instr_id=f"{200 + k}_0", objId=None, path=path[:1])
+                del item["end_vps"]
             self.data.append(item)
-        self.gt_trajs = {x["instr_id"]: (x["scan"], x["path"], x["objId"]) for x in self.data}
+        self.gt_trajs = {x["instr_id"]: (x["scan"], x["path"], x["objId"]) for x in self.data
+                         if x["objId"] is not None}
 
     def write_boxes(self, path) -> str:
         import json
@@ -445,9 +450,9 @@ class FakeReverieEnv(FakeDuetEnv):
             scan, vp = ob["scan"], ob["viewpoint"]
             ob["obj_ids"] = [self.obj_id_type(o) for o in self.visible_ids(scan, vp)]
             if not self.strip_privileged:
-                ob["gt_end_vps"] = item["end_vps"]
+                ob["gt_end_vps"] = item.get("end_vps", [])
                 ob["gt_obj_id"] = item["objId"]
-                ob["distance"] = min(self.shortest_distances[scan][vp][g] for g in item["end_vps"])
+                ob["distance"] = min((self.shortest_distances[scan][vp][g] for g in ob["gt_end_vps"]), default=0)
             obs.append(ob)
         return obs
 

@@ -117,6 +117,21 @@ def test_an_oracle_scores_sr_and_rgs_100_in_duets_eval(tmp_path, obj_id_type):
     assert {r["instr_id"]: r["pred_objid"] for r in duet.get_results()} == targets
 
 
+def test_duets_test_split_runs_the_baselines(tmp_path):
+    """DUET's test items have ``gt_obj_id`` None and ``gt_end_vps`` []: the oracle stops at the start (as on
+    R2R's test split) and predicts nothing; random walks and names a visible object. No eval: DUET only
+    writes the results (``--submit``), so they must be JSON."""
+    env, args = _env(tmp_path, test_split=True)
+    oracle = ShortestAgent(env.shortest_paths, env.shortest_distances, oracle_object=True)
+    duet, got = _run(env, args, agent=oracle)
+    assert {k: (r["trajectory"], r["pred_objid"]) for k, r in got.items()} == \
+        {item["instr_id"]: ([item["path"]], None) for item in env.data}
+    duet, got = _run(env, args, agent=RandomAgent(seed=0, max_moves=2))
+    assert all(len(r["trajectory"]) == 3 for r in got.values())
+    assert {r["pred_objid"] for r in got.values()} - {None}
+    json.dumps(duet.get_results())
+
+
 def test_no_prediction_is_none_and_never_grounds(tmp_path):
     """An agent that does not ground (or a stop where nothing is visible): ``pred_objid`` None, RGS 0."""
     env, args = _env(tmp_path)
