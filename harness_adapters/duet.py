@@ -9,6 +9,17 @@ comparing runs")::
 and DUET's usual evaluation runs with our options on its command line (``--tagavlm_config``,
 ``--tagavlm_set``, ``--tagavlm_agent``; see :mod:`harness_adapters.harness_agent`, which holds what
 DUET and MapGPT share: option reading, agent building, :class:`CurrentEnv`, ``test()``).
+R4R is the same line: DUET runs it through the same ``main_nav.py`` (``--dataset r4r``) and env, with
+``R4R_{split}_enc.json`` and the same ``{path_id}_{j}`` ids; nothing in the adapter differs.
+
+REVERIE: in ``map_nav_src/reverie/main_nav_obj.py`` the agent import
+(``from reverie.agent_obj import GMapObjectNavAgent``) becomes::
+
+    from harness_adapters.duet import TagaVLMDuetAgent as GMapObjectNavAgent
+
+Its observations' ``obj_ids`` get their boxes from ``BBoxes.json`` (``args.anno_dir``, where DUET
+reads it, or ``--tagavlm_boxes FILE``), the agent's grounding step runs when an episode ends, and
+each result carries DUET's ``pred_objid``, which ``ReverieObjectNavBatch.eval_metrics`` scores.
 
 DUET's ``build_dataset`` calls ``AutoTokenizer.from_pretrained('bert-base-uncased')``
 (``models/vlnbert_init.py`` ``get_tokenizer``) before any agent exists and never uses the result; offline,
