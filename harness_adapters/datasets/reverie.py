@@ -263,7 +263,8 @@ def _attach_goals(episodes: list[dict], boxes: ObjectBoxes, connectivity: Connec
         elif not goals:
             problems.append(f"{where} is visible from no viewpoint in {boxes.source} (no goal to reach)")
         elif connectivity is not None and not any(vp in connectivity.graph(scan) for vp in goals):
-            # Goals off the graph (excluded sweeps) are kept, as DUET keeps them: they are never reached.
+            # Goals off the graph (excluded sweeps) are kept and never reached; DUET's env would end the run
+            # (exit(0) in _get_obs) on such a target. The real files have none on val_seen / val_unseen.
             problems.append(f"{where} is visible only from viewpoints off the navigation graph "
                             f"({', '.join(goals[:3])}{', ...' if len(goals) > 3 else ''})")
         episode["goal_viewpoints"] = goals

@@ -66,10 +66,14 @@ def viewpoint_boxes(house: House, ids: np.ndarray, room: int | None) -> dict[str
 
 
 def house_boxes(house: House, cfg: WorldConfig) -> dict[str, dict]:
-    """``BBoxes.json`` entries of every viewpoint of ``house`` (rendered at ``cfg.render``'s view size)."""
+    """``BBoxes.json`` entries of every included viewpoint of ``house`` (rendered at ``cfg.render``'s view
+    size). Excluded sweeps get none, as in the real file: DUET's REVERIE env ends the run (``exit(0)``)
+    when a target is visible from a viewpoint off the navigation graph."""
     scene = build_scene(house)
     out = {}
     for vp in house.viewpoints:
+        if not vp.included:
+            continue
         room = house.room_at(vp.x, vp.y)
         ids = view_landmark_ids(scene, vp, cfg.render)
         out[f"{house.scan}_{vp.image_id}"] = viewpoint_boxes(house, ids, room.index if room else None)

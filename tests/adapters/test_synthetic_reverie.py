@@ -79,3 +79,18 @@ def test_r4r_joins_the_world_paths(world):
         graph = connectivity.graph(item["scan"])
         assert all(graph.is_edge(a, b) for a, b in zip(item["path"][:-1], item["path"][1:]))
         assert len(item["instructions"]) == 9
+
+
+def test_boxes_are_given_only_for_included_viewpoints(world):
+    # DUET's REVERIE env ends the run when a target is visible from a viewpoint off the graph
+    info, _ = world
+    data = json.loads((info.root / rv.REVERIE_DIRNAME / rv.BBOXES_FILE).read_text())
+    connectivity = Connectivity(info.root)
+    assert data
+    for key in data:
+        scan, vp = key.split("_")
+        assert vp in connectivity.graph(scan), key
+    excluded = [item["image_id"] for scan in connectivity.scans
+                for item in json.loads((info.root / "connectivity" / f"{scan}_connectivity.json").read_text())
+                if not item["included"]]
+    assert excluded, "the synthetic world should have excluded sweeps to leave out"
