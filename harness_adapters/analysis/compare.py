@@ -11,14 +11,20 @@ Inputs may be any mix of
 - R2R leaderboard submissions (a list of ``{instr_id, trajectory: [[vp, heading, elevation], ...]}``),
   validated like the leaderboard does.
 
-Everything but our runs is scored against the split's ground truth with
-:func:`harness_adapters.builtin.metrics.episode_metrics` (DUET's formulas), so every row of a table
-comes from the same code. One table per split: TL, NE, OSR, SR, SPL, nDTW, SDTW, CLS, episodes.
+The dataset (``--dataset r2r|r4r|reverie``, default R2R; a run folder's ``run.json`` ``dataset``)
+decides the ground truth and the rules: every input, our runs included, is rescored with
+``get_dataset(name).score`` (the code ``tagavlm eval`` scores with: DUET's formulas) after the
+trajectory is checked as the official evaluations check it, so every row of a table comes from the
+same code. One table per dataset and split, its columns the dataset's: TL, NE, OSR, SR, SPL, nDTW,
+SDTW, CLS on R2R and R4R; TL, OSR, SR, SPL, RGS, RGSPL on REVERIE; then episodes. On REVERIE the
+predicted object comes from our records' ``pred_obj_id``, DUET's ``pred_objid`` and the leaderboard's
+``predObjId`` (-1 = none; the submission validated by ``get_dataset("reverie").validate_submission``).
 
-Against a reference agent, on the same episodes, each agent gets the SR and SPL differences with a
-paired bootstrap 95% interval that resamples *paths*: a path's three instructions share a start,
-goal and house, so their outcomes are correlated and resampling instructions would give intervals
-that are too narrow. McNemar's test on SR is added (exact binomial when fewer than
+Against a reference agent, on the same episodes, each agent gets the SR and SPL (and on REVERIE RGS)
+differences with a paired bootstrap 95% interval that resamples *paths*: a path's three instructions
+share a start, goal and house, so their outcomes are correlated and resampling instructions would
+give intervals that are too narrow (REVERIE: every instruction of a ``path_id``, whatever its object).
+McNemar's test on SR is added (exact binomial when fewer than
 :data:`MCNEMAR_EXACT_BELOW` episodes are discordant, else chi-square with continuity correction);
 it treats episodes as independent, so the bootstrap interval is the figure to trust. Agents whose
 episode sets differ from the reference's are refused (the message counts and names the missing
@@ -36,9 +42,11 @@ from typing import Any
 
 import numpy as np
 
+from harness_adapters.analysis.ground_truth import GroundTruth, run_dataset, submission_triples
 from harness_adapters.builtin.evaluate import RESULTS_FILE, RUN_FILE
-from harness_adapters.builtin.metrics import EPISODE_METRIC_KEYS, PERCENT, aggregate, episode_metrics
-from harness_adapters.builtin.submission import SubmissionError, check_walk
+from harness_adapters.builtin.metrics import EPISODE_METRIC_KEYS, PERCENT, aggregate
+from harness_adapters.builtin.submission import SubmissionError
+from harness_adapters.datasets import DEFAULT_DATASET, Dataset, get_dataset
 from tagavlm_plugin.config_utils import ConfigError
 from tagavlm_plugin.errors import parse_json_line, read_json_file, read_text_file
 
@@ -47,14 +55,24 @@ MAPGPT_CASE_PREFIX = "case_InstrID_"
 DUET_FILE_SPLIT = re.compile(r"^(?:submit|detail)_(?P<split>.+)\.json$")
 """DUET's ``main_nav.py`` names its prediction files ``{submit|detail}_{env_name}.json``."""
 TRIPLE_LEN = 3
+DUET_OBJECT_KEY = "pred_objid"
+"""The predicted object of an entry of DUET's REVERIE predictions (``reverie/agent_obj.py``'s results)."""
+SUBMISSION_OBJECT_KEY = "predObjId"
+"""The predicted object of a REVERIE leaderboard entry (-1: none)."""
 
 TABLE_COLUMNS: tuple[tuple[str, str], ...] = (
     ("TL", "lengths"), ("NE", "nav_error"), ("OSR", "oracle_sr"), ("SR", "sr"), ("SPL", "spl"),
     ("nDTW", "nDTW"), ("SDTW", "SDTW"), ("CLS", "CLS"),
 )
-"""(column, DUET aggregate key) of the comparison table; ``episodes`` follows."""
+"""(column, DUET aggregate key) of the R2R comparison table; ``episodes`` follows (other datasets:
+:func:`table_columns`)."""
 PAIRED_METRICS: tuple[tuple[str, str], ...] = (("SR", "success"), ("SPL", "spl"))
-"""(column, per-episode key) of the metrics compared pairwise."""
+"""(column, per-episode key) of the metrics compared pairwise (grounding datasets add RGS)."""
+GROUNDING_PAIRED: tuple[str, str] = ("RGS", "rgs")
+GROUNDING_EPISODE_KEYS = ("action_steps", "trajectory_steps", "trajectory_lengths", "success", "oracle_success",
+                          "spl", "rgs", "rgspl")
+"""Per-episode keys of a grounding dataset's scores (REVERIE's ``_eval_item``, ``datasets.reverie``)."""
+STEPS_COLUMN = "steps"
 DEFAULT_RESAMPLES = 10_000
 DEFAULT_SEED = 0
 CONFIDENCE = 0.95
@@ -79,6 +97,25 @@ RESCORE_ABS_TOL = 1e-9
 computes both, so they agree exactly unless the record was edited or the data differ)."""
 
 
+def _dataset(dataset: str | Dataset | None) -> Dataset:
+    return dataset if isinstance(dataset, Dataset) else get_dataset(dataset, "--dataset")
+
+
+def table_columns(dataset: str | Dataset | None = None) -> tuple[tuple[str, str], ...]:
+    """(column, aggregate key) of a dataset's table: its summary columns without ``steps``."""
+    return tuple(c for c in _dataset(dataset).summary_columns if c[0] != STEPS_COLUMN)
+
+
+def paired_metrics(dataset: str | Dataset | None = None) -> tuple[tuple[str, str], ...]:
+    """(column, per-episode key) compared pairwise: SR and SPL, plus RGS on a grounding dataset."""
+    return PAIRED_METRICS + ((GROUNDING_PAIRED,) if _dataset(dataset).grounding else ())
+
+
+def episode_keys(dataset: str | Dataset | None = None) -> tuple[str, ...]:
+    """The per-episode score keys a dataset's records carry (and a rescore must reproduce)."""
+    return GROUNDING_EPISODE_KEYS if _dataset(dataset).grounding else EPISODE_METRIC_KEYS
+
+
 @dataclass
 class AgentResults:
     """One input: an agent's per-episode metrics (DUET's per-episode keys, rates 0/1) on one split."""
@@ -89,7 +126,8 @@ class AgentResults:
     kind: str
     """``run``, ``duet``, ``mapgpt`` or ``submission``."""
     episodes: dict[str, dict[str, float]]
-    """``instr_id`` -> :func:`episode_metrics` dict."""
+    """``instr_id`` -> the dataset's per-episode scores (``Dataset.score(...)["metrics"]``)."""
+    dataset: str = DEFAULT_DATASET
 
 
 @dataclass(frozen=True)
@@ -135,19 +173,32 @@ class SplitComparison:
     mcnemar: dict[str, McNemar] = field(default_factory=dict)
     dropped: dict[str, int] = field(default_factory=dict)
     """With ``intersect``: agent -> episodes left out because another agent lacks them."""
+    dataset: str = DEFAULT_DATASET
+
+    @property
+    def title(self) -> str:
+        """``val_unseen`` on R2R (as before datasets existed), ``reverie val_unseen`` otherwise."""
+        return self.split if self.dataset == DEFAULT_DATASET else f"{self.dataset} {self.split}"
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        out = {
             "split": self.split, "reference": self.reference, "episodes": self.episodes, "table": self.rows,
             "paired": {a: {m: iv.to_dict() for m, iv in ivs.items()} for a, ivs in self.paired.items()},
             "mcnemar": {a: t.to_dict() for a, t in self.mcnemar.items()},
             "dropped": self.dropped,
         }
+        if self.dataset != DEFAULT_DATASET:  # R2R's compare.json stays as it was
+            out = {"dataset": self.dataset, **out}
+        return out
 
 
 # --------------------------------------------------------------------------- statistics
-def path_of(instr_id: str) -> str:
-    """R2R's ``{path_id}_{k}`` -> ``path_id`` (the unit the bootstrap resamples)."""
+def path_of(instr_id: str, dataset: str | Dataset | None = None) -> str:
+    """The unit the bootstrap resamples: R2R's (and R4R's) ``{path_id}_{k}`` -> ``path_id``; on a
+    grounding dataset (REVERIE's ``{path_id}_{objId}_{j}``) the ``path_id``, so the instructions of
+    every object of one path go together."""
+    if dataset is not None and _dataset(dataset).grounding:
+        return instr_id.split("_", 1)[0]
     return instr_id.rsplit("_", 1)[0]
 
 
@@ -250,13 +301,16 @@ class _RunRecords:
     stored: dict[str, dict[str, float]]
     """``instr_id`` -> the record's stored ``metrics``."""
     lines: dict[str, int]
+    dataset: Dataset = field(default_factory=lambda: get_dataset(None))
+    objects: dict[str, str | None] = field(default_factory=dict)
+    """``instr_id`` -> the record's ``pred_obj_id`` (grounding datasets)."""
 
 
-def _check_metrics(where: str, metrics: object) -> dict[str, float]:
+def _check_metrics(where: str, metrics: object, keys: Sequence[str] = EPISODE_METRIC_KEYS) -> dict[str, float]:
     """A record's stored per-episode metrics: every key the table needs, each a finite number."""
     if not isinstance(metrics, dict):
         raise ConfigError(f"{where}: 'metrics' must be an object, got {type(metrics).__name__}")
-    for key in EPISODE_METRIC_KEYS:
+    for key in keys:
         if key not in metrics:
             raise ConfigError(f"{where}: 'metrics' has no {key!r}")
         value = metrics[key]
@@ -270,25 +324,32 @@ def _is_nested_trajectory(trajectory: object) -> bool:
         isinstance(step, list) and all(isinstance(v, str) for v in step) for step in trajectory)
 
 
-def _read_run(path: Path) -> _RunRecords:
+def _object_id(value: object, where: str, key: str, none: object = None) -> str | None:
+    """A predicted object id as the dataset scores it (a digit string, or None for no prediction):
+    ours (``pred_obj_id``: a string or null), DUET's (``pred_objid``: int, digit string or null),
+    the leaderboard's (``predObjId``: int, ``none`` = -1 for no object)."""
+    if value is None or (none is not None and not isinstance(value, bool) and value == none):
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, str)) or not str(value).isdigit():
+        raise ConfigError(f"{where}: {key!r} must be an object id (digits) or null, got {value!r:.40}")
+    return str(value)
+
+
+def _read_run(path: Path, dataset: str | None = None) -> _RunRecords:
     """Our run folder or ``results.jsonl``: every record checked (a string ``instr_id`` given once,
     a DUET-style trajectory or finite stored metrics); never repaired (read-only, unlike
-    ``evaluate.read_results``, which trims the torn last line of a run still writing)."""
+    ``evaluate.read_results``, which trims the torn last line of a run still writing). The dataset is
+    the ``run.json``'s (absent: R2R); ``dataset`` (``--dataset``) naming another is refused."""
+    from harness_adapters.analysis.ground_truth import read_run_record
+
     results = path / RESULTS_FILE if path.is_dir() else path
-    run_file = results.parent / RUN_FILE
-    agent = split = data_dir = None
-    if run_file.is_file():
-        run = _read_json(run_file)
-        if not isinstance(run, dict):
-            raise ConfigError(f"{run_file}: expected a JSON object (a tagavlm eval run record), "
-                              f"got {type(run).__name__}")
-        agent, split, data_dir = run.get("agent"), run.get("split"), run.get("data_dir")
-        for key, value in (("agent", agent), ("split", split), ("data_dir", data_dir)):
-            if value is not None and not isinstance(value, str):
-                raise ConfigError(f"{run_file}: {key!r} must be a string, got {value!r}")
+    run = read_run_record(results)
+    agent, split, data_dir = run.get("agent"), run.get("split"), run.get("data_dir")
     if not results.is_file():
         raise ConfigError(f"{path}: no {RESULTS_FILE} (not a run folder of tagavlm eval)")
-    records = _RunRecords(agent, split, Path(data_dir) if data_dir else None, results, {}, {}, {})
+    ds = run_dataset(run, dataset, path)
+    keys = episode_keys(ds)
+    records = _RunRecords(agent, split, Path(data_dir) if data_dir else None, results, {}, {}, {}, ds)
     for n, line in enumerate(read_text_file(results, "run results", ConfigError).splitlines(), start=1):
         if not line.strip():
             continue
@@ -309,7 +370,15 @@ def _read_run(path: Path) -> _RunRecords:
         if "metrics" not in record:
             raise ConfigError(f"{results}: episode {instr_id} has no metrics "
                               "(a split without ground truth cannot be compared)")
-        records.stored[instr_id] = _check_metrics(where, record["metrics"])
+        records.stored[instr_id] = _check_metrics(where, record["metrics"], keys)
+        if ds.grounding:
+            if "pred_obj_id" not in record:
+                raise ConfigError(f"{where}: no 'pred_obj_id' (a {ds.name} record names its predicted object, "
+                                  "null for none)")
+            pred = record["pred_obj_id"]
+            if pred is not None and not isinstance(pred, str):
+                raise ConfigError(f"{where}: 'pred_obj_id' must be an object id string or null, got {pred!r:.40}")
+            records.objects[instr_id] = _object_id(pred, where, "pred_obj_id")
         if "trajectory" in record:
             if not _is_nested_trajectory(record["trajectory"]):
                 raise ConfigError(f"{where}: trajectory must be [[start], [viewpoints...], ...]")
@@ -331,11 +400,12 @@ def _run_episodes(path: Path, records: _RunRecords, split: str, scorer: "Scorer"
             raise ConfigError(f"{path}: --data-dir is needed to rescore its trajectories against the {split} "
                               f"ground truth ({where})")
         scorer = Scorer(records.data_dir)
-    rescored = scorer.score(split, records.results, records.trajectories)
+    rescored = scorer.score(split, records.results, records.trajectories, records.objects or None,
+                            dataset=records.dataset)
     episodes = dict(records.stored)
     for instr_id, metrics in rescored.items():
         stored = records.stored[instr_id]
-        for key in EPISODE_METRIC_KEYS:
+        for key in episode_keys(records.dataset):
             if not math.isclose(stored[key], metrics[key], rel_tol=RESCORE_REL_TOL, abs_tol=RESCORE_ABS_TOL):
                 raise ConfigError(f"{records.results}: line {records.lines[instr_id]} (instr_id {instr_id}): stored "
                                   f"{key} {stored[key]!r} differs from its trajectory's {metrics[key]!r} (an edited "
@@ -380,53 +450,51 @@ def _split_from_name(path: Path) -> str | None:
 
 
 class Scorer:
-    """Scores trajectories of one split against its ground truth (split files loaded once)."""
+    """Scores trajectories of a dataset's splits against their ground truth (each split loaded once,
+    with the dataset's own loader: :class:`~harness_adapters.analysis.ground_truth.GroundTruth`)."""
 
-    def __init__(self, data_dir: Path | None) -> None:
+    def __init__(self, data_dir: Path | None, dataset: str | Dataset | None = None) -> None:
         self.data_dir = data_dir
-        self._splits: dict[str, tuple[list[dict], dict[str, dict]]] = {}
-        self._connectivity = None
+        self.dataset = _dataset(dataset)
+        """The dataset of inputs that do not record one (``--dataset``; default R2R)."""
+        self.explicit = dataset is not None
+        """Whether ``dataset`` was named (a run folder on another dataset is then refused)."""
+        self._truths: dict[str, GroundTruth] = {}
 
-    def _load(self, split: str, source: Path) -> tuple[list[dict], dict[str, dict]]:
+    def truth(self, source: Path, split: str, dataset: Dataset | None = None) -> GroundTruth:
+        dataset = dataset or self.dataset
         if self.data_dir is None:
-            raise ConfigError(f"{source}: --data-dir is needed to score it against the {split} ground truth")
-        if split not in self._splits:
-            from harness_adapters.builtin.connectivity import Connectivity
-            from harness_adapters.builtin.episodes import load_episodes
+            raise ConfigError(f"{source}: --data-dir is needed to score it against the {dataset.name} {split} "
+                              "ground truth")
+        if dataset.name not in self._truths:
+            self._truths[dataset.name] = GroundTruth(self.data_dir, dataset)
+        return self._truths[dataset.name]
 
-            if self._connectivity is None:
-                self._connectivity = Connectivity(self.data_dir)
-            episodes = load_episodes(self.data_dir, split)
-            self._splits[split] = (episodes, {e["instr_id"]: e for e in episodes})
-        return self._splits[split]
-
-    def score(self, split: str, source: Path, trajectories: Mapping[str, list[list[str]]]) -> dict[str, dict]:
-        """``instr_id`` -> metrics for DUET-style nested trajectories; unknown ids are named."""
-        _, by_id = self._load(split, source)
+    def score(self, split: str, source: Path, trajectories: Mapping[str, list[list[str]]],
+              objects: Mapping[str, str | None] | None = None, dataset: Dataset | None = None
+              ) -> dict[str, dict]:
+        """``instr_id`` -> the dataset's per-episode metrics for DUET-style nested trajectories (and,
+        on a grounding dataset, the predicted object of each in ``objects``); unknown ids are named."""
+        truth = self.truth(source, split, dataset)
+        grounding = truth.dataset.grounding
+        if grounding and objects is None:
+            raise ConfigError(f"{source}: {truth.dataset.name} predictions must name the predicted object of "
+                              "every episode")
         out = {}
         for instr_id, trajectory in trajectories.items():
-            item = by_id.get(instr_id)
-            if item is None:
-                raise ConfigError(f"{source}: instr_id {instr_id!r} is not an episode of {split}")
-            if "distance" not in item and len(item["path"]) < 2:
-                raise ConfigError(f"{source}: {split} has no ground truth (instr_id {instr_id})")
-            graph = self._connectivity.graph(item["scan"])
-            try:
-                # As the official evaluation: from the episode's start, every hop an edge (no teleports).
-                check_walk([vp for step in trajectory for vp in step], item["path"][0], graph,
-                           f"instr_id {instr_id}", label="path")
-                out[instr_id] = episode_metrics(graph.shortest_distances, trajectory, item["path"])
-            except (KeyError, ValueError) as exc:
-                raise ConfigError(f"{source}: {exc}" if isinstance(exc, SubmissionError)
-                                  else f"{source}: instr_id {instr_id}: {exc}") from None
+            item = truth.item(split, instr_id, source)
+            record: dict[str, Any] = {"instr_id": instr_id, "trajectory": trajectory,
+                                      "submission": submission_triples(trajectory)}
+            if grounding:
+                record["pred_obj_id"] = objects[instr_id]
+            out[instr_id] = truth.score(item, record, source)["metrics"]
         return out
 
-    def validate_submission(self, split: str, source: Path, entries: list) -> None:
-        from harness_adapters.builtin.submission import validate_submission
-
-        episodes, _ = self._load(split, source)
+    def validate_submission(self, split: str, source: Path, entries: list, dataset: Dataset | None = None) -> None:
+        """The dataset's leaderboard validator (``require_all=False``: a subset of the split is compared)."""
+        truth = self.truth(source, split, dataset)
         try:
-            validate_submission(entries, episodes, self._connectivity, require_all=False)
+            truth.dataset.validate_submission(entries, truth.episodes(split), truth.connectivity, require_all=False)
         except SubmissionError as exc:
             raise ConfigError(f"{source}: {exc}") from None
 
@@ -448,8 +516,12 @@ def _entries(path: Path, kind: str) -> list:
     return [data] if isinstance(data, dict) else data
 
 
-def _trajectories(path: Path, entries: list) -> dict[str, list[list[str]]]:
+def _trajectories(path: Path, entries: list, grounding: bool = False
+                  ) -> tuple[dict[str, list[list[str]]], dict[str, str | None] | None]:
+    """DUET / MapGPT entries as ``instr_id`` -> nested trajectory and, on a grounding dataset,
+    ``instr_id`` -> DUET's ``pred_objid`` (every entry must carry it: null for no object)."""
     out: dict[str, list[list[str]]] = {}
+    objects: dict[str, str | None] = {}
     for n, entry in enumerate(entries):
         if not isinstance(entry, dict) or "instr_id" not in entry or "trajectory" not in entry:
             raise ConfigError(f"{path}: entry {n} has no instr_id/trajectory")
@@ -462,21 +534,39 @@ def _trajectories(path: Path, entries: list) -> dict[str, list[list[str]]]:
         if instr_id in out:
             raise ConfigError(f"{path}: entry {n}: instr_id {instr_id} appears twice")
         out[instr_id] = entry["trajectory"]
-    return out
+        if grounding:
+            where = f"{path}: entry {n} (instr_id {instr_id})"
+            if DUET_OBJECT_KEY not in entry:
+                raise ConfigError(f"{where}: no {DUET_OBJECT_KEY!r} (DUET's REVERIE predictions name the "
+                                  "predicted object, null for none)")
+            objects[instr_id] = _object_id(entry[DUET_OBJECT_KEY], where, DUET_OBJECT_KEY)
+    return out, (objects if grounding else None)
+
+
+def _submission_objects(path: Path, entries: list) -> dict[str, str | None]:
+    """``instr_id`` -> the leaderboard's ``predObjId`` (validated already; -1 = no object)."""
+    from harness_adapters.datasets.reverie import NO_OBJECT
+
+    return {e["instr_id"]: _object_id(e[SUBMISSION_OBJECT_KEY], f"{path}: instr_id {e['instr_id']}",
+                                      SUBMISSION_OBJECT_KEY, none=NO_OBJECT) for e in entries}
 
 
 def load_results(path: str | Path, split: str | None = None, data_dir: str | Path | None = None,
-                 name: str | None = None, scorer: Scorer | None = None) -> AgentResults:
+                 name: str | None = None, scorer: Scorer | None = None,
+                 dataset: str | Dataset | None = None) -> AgentResults:
     """Read one input (any format of the module docstring) into :class:`AgentResults`.
 
     ``split`` names the split of inputs that do not record it (DUET's files are named after it);
     a run folder of another split is refused. ``data_dir`` is needed for every input but our runs.
+    ``dataset`` (``--dataset``) is the dataset of inputs that do not record one (default: the
+    scorer's, R2R); a run folder whose ``run.json`` names another is refused.
     """
     path = Path(path)
     kind = detect_kind(path)
-    scorer = scorer or Scorer(Path(data_dir) if data_dir is not None else None)
+    explicit = _dataset(dataset) if dataset is not None else (scorer.dataset if scorer and scorer.explicit else None)
+    scorer = scorer or Scorer(Path(data_dir) if data_dir is not None else None, explicit)
     if kind == "run":
-        records = _read_run(path)
+        records = _read_run(path, explicit.name if explicit else None)
         run_split = records.split
         if split is not None and run_split is not None and run_split != split:
             raise ConfigError(f"{path}: a run on {run_split}, not on --split {split}")
@@ -484,7 +574,9 @@ def load_results(path: str | Path, split: str | None = None, data_dir: str | Pat
         if run_split is None:
             raise ConfigError(f"{path}: no {RUN_FILE} next to it says the split; pass --split")
         episodes = _run_episodes(path, records, run_split, scorer)
-        return AgentResults(name or records.agent or path.stem, run_split, path, kind, episodes)
+        return AgentResults(name or records.agent or path.stem, run_split, path, kind, episodes,
+                            records.dataset.name)
+    ds = explicit or scorer.dataset
     file_split = _split_from_name(path) if kind == "duet" or kind == "submission" else None
     split = split or file_split
     if split is None:
@@ -493,19 +585,30 @@ def load_results(path: str | Path, split: str | None = None, data_dir: str | Pat
     if not isinstance(entries, list) or not entries:
         raise ConfigError(f"{path}: expected a non-empty JSON list of predictions")
     if kind == "submission":
-        scorer.validate_submission(split, path, entries)
+        scorer.validate_submission(split, path, entries, ds)
         trajectories = {e["instr_id"]: _nested_from_triples(e["trajectory"]) for e in entries}
+        objects = _submission_objects(path, entries) if ds.grounding else None
     else:
-        trajectories = _trajectories(path, entries)
-    episodes = scorer.score(split, path, trajectories)
-    return AgentResults(name or (path.name if path.is_dir() else path.stem), split, path, kind, episodes)
+        trajectories, objects = _trajectories(path, entries, ds.grounding)
+    episodes = scorer.score(split, path, trajectories, objects, dataset=ds)
+    return AgentResults(name or (path.name if path.is_dir() else path.stem), split, path, kind, episodes, ds.name)
 
 
 # --------------------------------------------------------------------------- comparison
-def table_row(episodes: Sequence[Mapping[str, float]]) -> dict[str, float]:
-    """The comparison table's row (DUET's aggregates, rates x100) and the episode count."""
-    means = aggregate(list(episodes))
-    row = {column: means[key] for column, key in TABLE_COLUMNS}
+def dataset_means(episodes: Sequence[Mapping[str, float]], dataset: str | Dataset | None = None) -> dict[str, float]:
+    """The dataset's averages of per-episode scores (``Dataset.aggregate``; rates x100). R2R's also
+    averages the official evaluation's scores, which the table does not show: its DUET part is
+    :func:`builtin.metrics.aggregate`."""
+    ds = _dataset(dataset)
+    if "official" in ds.gt_record_keys:
+        return aggregate(list(episodes))
+    return ds.aggregate([{"metrics": m} for m in episodes])
+
+
+def table_row(episodes: Sequence[Mapping[str, float]], dataset: str | Dataset | None = None) -> dict[str, float]:
+    """The comparison table's row (the dataset's aggregates, rates x100) and the episode count."""
+    means = dataset_means(episodes, dataset)
+    row = {column: means[key] for column, key in table_columns(dataset)}
     row["episodes"] = len(episodes)
     return row
 
@@ -521,7 +624,7 @@ def compare_split(agents: Sequence[AgentResults], reference: str, intersect: boo
     by_name = {a.name: a for a in agents}
     if reference not in by_name:
         raise ConfigError(f"--reference {reference!r} is not among the agents ({', '.join(by_name)})")
-    split = agents[0].split
+    split, dataset = agents[0].split, agents[0].dataset
     ref = by_name[reference]
     ref_ids = set(ref.episodes)
     shared = set(ref_ids)
@@ -537,7 +640,8 @@ def compare_split(agents: Sequence[AgentResults], reference: str, intersect: boo
                              f"({_missing_text(missing)})")
             if extra:
                 parts.append(f"has {len(extra)} episodes the reference lacks ({_missing_text(extra)})")
-            raise ConfigError(f"{agent.source}: agent {agent.name!r} on {split} {' and '.join(parts)}; "
+            on = split if dataset == DEFAULT_DATASET else f"{dataset} {split}"
+            raise ConfigError(f"{agent.source}: agent {agent.name!r} on {on} {' and '.join(parts)}; "
                               "paired statistics need the same episodes (pass --intersect to use the shared ones)")
         shared &= ids
     if not shared:
@@ -545,16 +649,18 @@ def compare_split(agents: Sequence[AgentResults], reference: str, intersect: boo
     ids = sorted(shared)
     dropped = {a.name: len(a.episodes) - len(ids) for a in agents if len(a.episodes) != len(ids)}
     result = SplitComparison(split, reference, len(ids),
-                             {a.name: table_row([a.episodes[i] for i in ids]) for a in agents}, dropped=dropped)
+                             {a.name: table_row([a.episodes[i] for i in ids], dataset) for a in agents},
+                             dropped=dropped, dataset=dataset)
     path_index: dict[str, int] = {}
-    groups = np.array([path_index.setdefault(path_of(i), len(path_index)) for i in ids])
+    groups = np.array([path_index.setdefault(path_of(i, dataset), len(path_index)) for i in ids])
     draws = Resamples(len(path_index), resamples, seed)
-    ref_values = {key: np.array([ref.episodes[i][key] for i in ids], dtype=np.float64) for _, key in PAIRED_METRICS}
+    paired = paired_metrics(dataset)
+    ref_values = {key: np.array([ref.episodes[i][key] for i in ids], dtype=np.float64) for _, key in paired}
     for agent in agents:
         if agent.name == reference:
             continue
         intervals = {}
-        for column, key in PAIRED_METRICS:
+        for column, key in paired:
             values = np.array([agent.episodes[i][key] for i in ids], dtype=np.float64)
             diff, low, high = paired_interval((values - ref_values[key]) * PERCENT, groups, draws)
             intervals[column] = Interval(diff, low, high)
@@ -565,7 +671,7 @@ def compare_split(agents: Sequence[AgentResults], reference: str, intersect: boo
 
 def compare(agents: Sequence[AgentResults], reference: str | None = None, intersect: bool = False,
             resamples: int = DEFAULT_RESAMPLES, seed: int = DEFAULT_SEED) -> list[SplitComparison]:
-    """One :class:`SplitComparison` per split, in the order the splits first appear.
+    """One :class:`SplitComparison` per dataset and split, in the order they first appear.
 
     ``reference`` defaults to the first agent; on a split where it has no results, that split's
     first agent is the reference.
@@ -575,17 +681,17 @@ def compare(agents: Sequence[AgentResults], reference: str | None = None, inters
     names = [a.name for a in agents]
     duplicates = sorted({n for n in names if names.count(n) > 1})
     for name in duplicates:
-        splits = [a.split for a in agents if a.name == name]
+        splits = [(a.dataset, a.split) for a in agents if a.name == name]
         if len(set(splits)) < len(splits):
             raise ConfigError(f"two inputs are named {name!r} on the same split; name them with --name")
     if reference is not None and reference not in names:
         raise ConfigError(f"--reference {reference!r} is not among the agents ({', '.join(dict.fromkeys(names))})")
     reference = reference or names[0]
-    splits: dict[str, list[AgentResults]] = {}
+    splits: dict[tuple[str, str], list[AgentResults]] = {}
     for agent in agents:
-        splits.setdefault(agent.split, []).append(agent)
+        splits.setdefault((agent.dataset, agent.split), []).append(agent)
     out = []
-    for split, members in splits.items():
+    for members in splits.values():
         ref = reference if any(a.name == reference for a in members) else members[0].name
         out.append(compare_split(members, ref, intersect, resamples, seed))
     return out
@@ -610,20 +716,21 @@ def _p_text(p_value: float) -> str:
 
 def split_markdown(result: SplitComparison) -> str:
     """The split's metrics table and its paired-statistics table, as Markdown."""
-    columns = [c for c, _ in TABLE_COLUMNS]
+    columns = [c for c, _ in table_columns(result.dataset)]
     metrics = _markdown(["agent", *columns, "episodes"],
                         [[a, *(f"{row[c]:.2f}" for c in columns), str(int(row["episodes"]))]
                          for a, row in result.rows.items()])
-    lines = [f"### {result.split}: {result.episodes} episodes, reference {result.reference}", "", metrics]
+    lines = [f"### {result.title}: {result.episodes} episodes, reference {result.reference}", "", metrics]
     if result.dropped:
         lines += ["", "With --intersect, left out: " + ", ".join(f"{a} {n}" for a, n in result.dropped.items())]
     if result.paired:
-        stats = [[a, iv["SR"].text(), iv["SPL"].text(), f"{result.mcnemar[a].b}/{result.mcnemar[a].c}",
+        paired = [c for c, _ in paired_metrics(result.dataset)]
+        stats = [[a, *(iv[c].text() for c in paired), f"{result.mcnemar[a].b}/{result.mcnemar[a].c}",
                   _p_text(result.mcnemar[a].p_value), result.mcnemar[a].test]
                  for a, iv in result.paired.items()]
         lines += ["", f"Difference from {result.reference} (x100, paired bootstrap {CONFIDENCE:.0%} interval over "
                   "paths); McNemar on SR (b = only the reference succeeded, c = only the agent):", "",
-                  _markdown(["agent", "ΔSR [95% CI]", "ΔSPL [95% CI]", "McNemar b/c", "p", "test"], stats)]
+                  _markdown(["agent", *(f"Δ{c} [95% CI]" for c in paired), "McNemar b/c", "p", "test"], stats)]
     return "\n".join(lines)
 
 
@@ -638,18 +745,20 @@ def plot_comparison(results: Sequence[SplitComparison], out_path: str | Path) ->
 
     plt = _pyplot()
     fig, axes = plt.subplots(len(results), 2, figsize=(11, 3.6 * len(results)), squeeze=False)
-    width = 0.38
     for (ax_abs, ax_diff), result in zip(axes, results):
         agents = list(result.rows)
         x = np.arange(len(agents))
-        for offset, (column, _) in zip((-width / 2, width / 2), PAIRED_METRICS):
+        paired = paired_metrics(result.dataset)
+        width = 0.76 / len(paired)
+        offsets = [(k - (len(paired) - 1) / 2) * width for k in range(len(paired))]
+        for offset, (column, _) in zip(offsets, paired):
             ax_abs.bar(x + offset, [result.rows[a][column] for a in agents], width, label=column)
         ax_abs.set_xticks(x, agents, rotation=20, ha="right")
-        ax_abs.set_title(f"{result.split} ({result.episodes} episodes)")
+        ax_abs.set_title(f"{result.title} ({result.episodes} episodes)")
         ax_abs.legend()
         others = [a for a in agents if a in result.paired]
         xo = np.arange(len(others))
-        for offset, (column, _) in zip((-width / 2, width / 2), PAIRED_METRICS):
+        for offset, (column, _) in zip(offsets, paired):
             ivs = [result.paired[a][column] for a in others]
             diffs = np.array([iv.diff for iv in ivs])
             errors = np.array([[iv.diff - iv.low for iv in ivs], [iv.high - iv.diff for iv in ivs]])
@@ -673,7 +782,8 @@ def write_outputs(results: Sequence[SplitComparison], folder: str | Path, inputs
     paths = {key: out / name for key, name in OUTPUT_FILES.items()}
     payload = {
         "inputs": [{"name": a.name, "split": a.split, "kind": a.kind, "source": str(a.source),
-                    "episodes": len(a.episodes)} for a in inputs],
+                    "episodes": len(a.episodes), **({} if a.dataset == DEFAULT_DATASET else {"dataset": a.dataset})}
+                   for a in inputs],
         "bootstrap": {"resamples": resamples, "seed": seed, "confidence": CONFIDENCE, "unit": "path"},
         "splits": [r.to_dict() for r in results],
     }

@@ -7,8 +7,12 @@ and how it stopped (before moving, with fewer moves than the ground truth); over
 many passed within the success radius (oracle success). On a synthetic world, whose floor plans say
 which room each viewpoint is in, it also counts the episodes that entered the goal's room, how many
 of those stopped in it (reaching the room and recognising it are different skills), and the failures
-that entered or ended in it. Comparing two results files (an agent and the ``random`` baseline)
-shows whether a model navigates or is lucky.
+that entered or ended in it. On REVERIE (success: stopping where the target object is visible) it
+adds the grounding rows: episodes that named the target (RGS), that named no object, and the
+successes that named a wrong object or none (reaching the object and recognising it are different
+skills too). The dataset is the run's (``run.json``; absent: R2R) or ``dataset``; on R4R and REVERIE
+the trajectories are checked and rescored with the dataset's rules. Comparing two results files (an
+agent and the ``random`` baseline) shows whether a model navigates or is lucky.
 
     tagavlm outcomes --results runs/demo/runs/tagavlm/results.jsonl --data-dir .cache/demo/world/FINGERPRINT
 
@@ -35,8 +39,16 @@ ROWS: tuple[tuple[str, str, str], ...] = (
     ("failed_ended_in_goal_room", "failures that stopped in the goal's room", "failures"),
 )
 """The rows of :func:`markdown`: counted field, label, what it is a share of."""
+GROUNDING_ROWS: tuple[tuple[str, str, str], ...] = (
+    ("grounded", "named the target object (RGS)", "episodes"),
+    ("no_object", "named no object", "episodes"),
+    ("success_not_grounded", "successes that named another object or none", "success"),
+)
+"""The rows added on a grounding dataset (REVERIE); in ``to_json`` only when counted."""
+ALL_ROWS = ROWS + GROUNDING_ROWS
 
-DENOMINATOR_LABELS = {"gt_moves": "gt moves", "entered_goal_room": "episodes that entered it"}
+DENOMINATOR_LABELS = {"gt_moves": "gt moves", "entered_goal_room": "episodes that entered it",
+                      "success": "successes"}
 """How :func:`markdown` names a denominator (others: the field name)."""
 
 
@@ -62,27 +74,33 @@ class OutcomeReport:
     """Of ``entered_goal_room``, the episodes that ended in the goal's room."""
     failed_entered_goal_room: int | None = None
     failed_ended_in_goal_room: int | None = None
+    grounded: int | None = None
+    """Episodes whose predicted object is the target (REVERIE's RGS); None on datasets without
+    grounding, like every grounding count."""
+    no_object: int | None = None
+    success_not_grounded: int | None = None
 
     def rate(self, name: str) -> float | None:
         """``name`` as a percentage of its denominator (None when not counted or nothing to divide by)."""
-        for field_name, _, denominator in ROWS:
+        for field_name, _, denominator in ALL_ROWS:
             if field_name == name:
                 value, total = getattr(self, name), getattr(self, denominator)
                 return None if value is None or not total else 100.0 * value / total
-        raise KeyError(f"unknown outcome {name!r} (choose from {', '.join(r[0] for r in ROWS)})")
+        raise KeyError(f"unknown outcome {name!r} (choose from {', '.join(r[0] for r in ALL_ROWS)})")
 
     def to_json(self) -> dict[str, Any]:
+        rows = ALL_ROWS if self.grounded is not None else ROWS
         return {"results": self.results, "episodes": self.episodes, "failures": self.failures,
                 "gt_moves": self.gt_moves,
-                "counts": {name: getattr(self, name) for name, _, _ in ROWS},
-                "rates": {name: self.rate(name) for name, _, _ in ROWS}}
+                "counts": {name: getattr(self, name) for name, _, _ in rows},
+                "rates": {name: self.rate(name) for name, _, _ in rows}}
 
 
 def markdown(reports: Sequence[tuple[str, OutcomeReport]]) -> str:
     """One column per (name, report); rows a report did not count (rooms on real data) are left out."""
     if not reports:
         raise ValueError("markdown: no reports to show")
-    rows = [r for r in ROWS if any(getattr(rep, r[0]) is not None for _, rep in reports)]
+    rows = [r for r in ALL_ROWS if any(getattr(rep, r[0]) is not None for _, rep in reports)]
     lines = ["| outcome | of | " + " | ".join(name for name, _ in reports) + " |",
              "| --- | --- | " + " | ".join("---:" for _ in reports) + " |"]
     for field_name, label, denominator in rows:
@@ -105,23 +123,29 @@ def _followed(agent: Sequence[str], gt: Sequence[str]) -> int:
     return count
 
 
-def episode_outcomes(results_path: str | Path, data_dir: str | Path, split: str | None = None) -> OutcomeReport:
+def episode_outcomes(results_path: str | Path, data_dir: str | Path, split: str | None = None,
+                     dataset: str | None = None) -> OutcomeReport:
     """Count the outcomes of every episode of ``results_path`` (see the module docstring).
 
-    Ground truth and positions come from ``data_dir`` as for ``tagavlm plot``; room rows need a
-    synthetic world (``world.json``), else they stay None.
+    Ground truth and positions come from ``data_dir`` as for ``tagavlm plot`` (``dataset``: as
+    there); room rows need a synthetic world (``world.json``), else they stay None; grounding rows
+    need a grounding dataset (REVERIE).
     """
     from harness_adapters.analysis.decisions import room_lookup
+    from harness_adapters.analysis.ground_truth import read_run_record, run_dataset
     from harness_adapters.analysis.plotting import agent_hops, episode_maps_from_results, flatten_path
 
-    maps = episode_maps_from_results(results_path, data_dir, split=split)
+    maps = episode_maps_from_results(results_path, data_dir, split=split, dataset=dataset)
     if not maps:
         raise ValueError(f"{results_path}: no episodes")
+    grounding = run_dataset(read_run_record(Path(results_path)), dataset, Path(results_path)).grounding
     rooms = room_lookup(data_dir)
     report = OutcomeReport(results=str(results_path))
     if rooms is not None:
         report.entered_goal_room = report.stopped_in_entered_goal_room = 0
         report.failed_entered_goal_room = report.failed_ended_in_goal_room = 0
+    if grounding:
+        report.grounded = report.no_object = report.success_not_grounded = 0
     for episode in maps:
         if "SR" not in episode.metrics:
             raise ValueError(f"{results_path}: episode {episode.instr_id} has no success metric")
@@ -147,6 +171,13 @@ def episode_outcomes(results_path: str | Path, data_dir: str | Path, split: str 
             entered, ended = goal_room in visited, visited[-1] == goal_room
             report.entered_goal_room += int(entered)
             report.stopped_in_entered_goal_room += int(ended)  # ending there implies having entered
+        if grounding:
+            if "RGS" not in episode.metrics:
+                raise ValueError(f"{results_path}: episode {episode.instr_id} has no grounding metric")
+            grounded = episode.metrics["RGS"] > 0
+            report.grounded += int(grounded)
+            report.no_object += int(episode.pred_obj_id is None)
+            report.success_not_grounded += int(success and not grounded)
         if success:
             continue
         report.failures += 1
@@ -157,4 +188,4 @@ def episode_outcomes(results_path: str | Path, data_dir: str | Path, split: str 
     return report
 
 
-__all__ = ["DENOMINATOR_LABELS", "OutcomeReport", "episode_outcomes", "markdown", "ROWS"]
+__all__ = ["ALL_ROWS", "DENOMINATOR_LABELS", "GROUNDING_ROWS", "OutcomeReport", "episode_outcomes", "markdown", "ROWS"]

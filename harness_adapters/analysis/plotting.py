@@ -4,8 +4,11 @@ A top-down map shows one episode on its scan's navigation graph (positions from 
 metres, seen from above with +y up): graph edges and nodes in grey, the ground-truth path in
 green, the agent's path as arrows, hops that go back to a node the agent had already visited
 (TagaVLM's backtracking global actions) dashed in red, the start, the goal with its 3 m success
-circle, and where the agent stopped. Matterport scans have several floors, so only the nodes
-on the floors the episode touches are drawn (see :data:`FLOOR_MARGIN_M`).
+circle, and where the agent stopped. On an object-goal dataset (REVERIE) success is stopping where
+the target object is visible, not a radius: the viewpoints that see it (the episode's
+``goal_viewpoints``) are drawn as goals of their own, in the legend with the object's id, and no
+circle. Matterport scans have several floors, so only the nodes on the floors the episode touches
+are drawn (see :data:`FLOOR_MARGIN_M`).
 
 matplotlib is an optional dependency (``pip install tagavlm-plugin[plot]``); it is imported
 lazily with the non-interactive Agg backend so plotting works on headless machines.
@@ -51,10 +54,11 @@ COLOURS = {
     "start": "#000000",
     "goal": "#ff9f1c",
     "stop": "#1f77b4",
+    "target_views": "#9467bd",
 }
 """Colour of each picture element (also used by the legend)."""
 
-SUCCESS_LABELS = frozenset({"SR", "OSR"})
+SUCCESS_LABELS = frozenset({"SR", "OSR", "RGS"})
 """Per-episode metrics that are success flags rather than quantities."""
 
 BAR_METRICS = ("TL", "NE", "OSR", "SR", "SPL", "nDTW")
@@ -103,6 +107,13 @@ class EpisodeMap:
     instruction: str = ""
     metrics: Mapping[str, float] = field(default_factory=dict)
     """Per-episode metrics shown under the title (e.g. ``{"NE": 1.2, "SR": 100.0}``)."""
+    goal_viewpoints: Sequence[str] = ()
+    """Object-goal episodes (REVERIE): the viewpoints from which the target object is visible (those
+    off the scan's graph are not drawn); empty for viewpoint goals (R2R, R4R)."""
+    target_object: str | None = None
+    """The target object's id (REVERIE), named in the legend."""
+    pred_obj_id: str | None = None
+    """The object the agent named when it stopped (REVERIE; None: none)."""
 
     def __post_init__(self) -> None:
         if not self.gt_path:
@@ -165,9 +176,15 @@ def agent_hops(agent_path: Sequence[Sequence[str]]) -> list[Hop]:
     return hops
 
 
+def target_views(episode: EpisodeMap) -> list[str]:
+    """The episode's goal viewpoints that have a position (are on the scan's navigation graph)."""
+    return [vp for vp in episode.goal_viewpoints if vp in episode.positions]
+
+
 def _floor_nodes(episode: EpisodeMap) -> list[str]:
-    """Viewpoints on the floors the episode touches (by height), always including its own nodes."""
-    own = set(episode.gt_path) | set(flatten_path(episode.agent_path))
+    """Viewpoints on the floors the episode touches (by height), always including its own nodes
+    (and the viewpoints that see the target object)."""
+    own = set(episode.gt_path) | set(flatten_path(episode.agent_path)) | set(target_views(episode))
     heights = [episode.positions[vp][2] for vp in own]
     low, high = min(heights) - FLOOR_MARGIN_M, max(heights) + FLOOR_MARGIN_M
     return [vp for vp, pos in episode.positions.items() if low <= pos[2] <= high or vp in own]
@@ -240,11 +257,18 @@ def draw_episode_map(episode: EpisodeMap, dpi: int = DEFAULT_DPI) -> "Figure":
 
     # A split without ground truth (test) gives only the start: there is no goal to draw.
     has_goal = len(episode.gt_path) > 1
+    views = target_views(episode)
+    object_goal = bool(episode.goal_viewpoints)  # success = stop where the object is seen: no radius
     start, goal = xy[episode.gt_path[0]], xy[episode.gt_path[-1]]
     stop = xy[flatten_path(episode.agent_path)[-1]]
     ax.scatter(*start, marker="s", s=90, color=COLOURS["start"], zorder=6)
+    if views:
+        ax.scatter([xy[v][0] for v in views], [xy[v][1] for v in views], marker="D", s=70, facecolors="none",
+                   edgecolors=COLOURS["target_views"], linewidths=2.0, zorder=5)
     if has_goal:
-        ax.add_patch(plt.Circle(goal, SUCCESS_RADIUS_M, fill=False, ls=":", lw=1.2, color=COLOURS["goal"], zorder=4))
+        if not object_goal:
+            ax.add_patch(plt.Circle(goal, SUCCESS_RADIUS_M, fill=False, ls=":", lw=1.2, color=COLOURS["goal"],
+                                    zorder=4))
         ax.scatter(*goal, marker="*", s=260, color=COLOURS["goal"], edgecolors="black", linewidths=0.6, zorder=6)
     ax.scatter(*stop, marker="X", s=110, color=COLOURS["stop"], edgecolors="white", linewidths=0.8, zorder=7)
 
@@ -257,15 +281,22 @@ def draw_episode_map(episode: EpisodeMap, dpi: int = DEFAULT_DPI) -> "Figure":
                label=f"goal ({SUCCESS_RADIUS_M:g} m circle)"),
         Line2D([], [], color=COLOURS["stop"], marker="X", ms=9, ls="", label="agent stop"),
     ]
+    if object_goal:
+        legend[4].set_label("ground-truth end")
+        obj = f"object {episode.target_object}" if episode.target_object is not None else "the target object"
+        count = f"{len(views)} viewpoint{'s' if len(views) != 1 else ''}"
+        legend.insert(5, Line2D([], [], color=COLOURS["target_views"], marker="D", ms=7, ls="", markerfacecolor="none",
+                                markeredgewidth=2.0, label=f"sees {obj} ({count})"))
     if not has_goal:
-        legend = [h for h in legend if h.get_label() not in ("ground truth", f"goal ({SUCCESS_RADIUS_M:g} m circle)")]
+        legend = [h for h in legend if h.get_label() not in ("ground truth", f"goal ({SUCCESS_RADIUS_M:g} m circle)",
+                                                             "ground-truth end")]
     backtracks = sum(h.backtrack for h in hops)
     if backtracks:  # only when present, so a red mark always means the agent went back
         legend.insert(3, Line2D([], [], color=COLOURS["backtrack"], lw=1.8, ls="--",
                                 label=f"backtracking ({backtracks} hop{'s' if backtracks > 1 else ''})"))
     ax.legend(handles=legend, loc="best", fontsize=7, framealpha=0.85)
 
-    radius = SUCCESS_RADIUS_M if has_goal else 0.0
+    radius = SUCCESS_RADIUS_M if has_goal and not object_goal else 0.0
     xs = [p[0] for p in xy.values()] + [goal[0] - radius, goal[0] + radius]
     ys = [p[1] for p in xy.values()] + [goal[1] - radius, goal[1] + radius]
     ax.set_xlim(min(xs) - MAP_MARGIN_M, max(xs) + MAP_MARGIN_M)
@@ -349,6 +380,7 @@ EPISODE_METRIC_KEYS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("OSR", ("oracle_success", "oracle_sr", "OSR")),
     ("SPL", ("spl", "SPL")),
     ("nDTW", ("nDTW", "ndtw")),
+    ("RGS", ("rgs", "RGS")),
 )
 """(label, accepted keys) of the per-episode metrics shown under an episode map's title."""
 
@@ -413,17 +445,25 @@ def episode_maps_from_results(
     episodes: int | None = None,
     split: str | None = None,
     instr_ids: Sequence[str] | None = None,
+    dataset: str | None = None,
 ) -> list[EpisodeMap]:
     """Episode maps for the records of a built-in-harness results file.
 
-    The ground-truth path and instruction come from ``{data_dir}/r2r/R2R_{split}.json`` (all
-    splits when ``split`` is None), positions and edges from ``{data_dir}/connectivity``. Picks the
-    records named in ``instr_ids``, else the first ``episodes`` records (all when None).
+    R2R: the ground-truth path and instruction come from ``{data_dir}/r2r/R2R_{split}.json`` (all
+    splits when ``split`` is None), positions and edges from ``{data_dir}/connectivity``, the metrics
+    from the records. Other datasets (``dataset``, default the ``run.json``'s, else R2R): the episodes
+    of ``split`` (default the ``run.json``'s, else every split) from the dataset's own loader, each
+    trajectory checked and rescored with the dataset's rules (:mod:`.ground_truth`). Picks the records
+    named in ``instr_ids``, else the first ``episodes`` records (all when None).
     """
+    from harness_adapters.analysis.ground_truth import read_run_record, run_dataset
     from harness_adapters.builtin.connectivity import load_scan_graph
+    from harness_adapters.datasets import DEFAULT_DATASET
 
     root = Path(data_dir)
     records = read_results(results_path)
+    run = read_run_record(Path(results_path))
+    ds = run_dataset(run, dataset, Path(results_path))
     if instr_ids is not None:
         by_id = {r["instr_id"]: r for r in records}
         unknown = [i for i in instr_ids if i not in by_id]
@@ -432,6 +472,8 @@ def episode_maps_from_results(
         records = [by_id[i] for i in instr_ids]
     elif episodes is not None:
         records = records[:episodes]
+    if ds.name != DEFAULT_DATASET:
+        return _dataset_maps(Path(results_path), records, root, ds, split or run.get("split"))
     annotations = _annotation_index(root, split)
     graphs: dict[str, Any] = {}
     maps = []
@@ -461,6 +503,56 @@ def episode_maps_from_results(
     return maps
 
 
+def _scan_layout(graph: Any) -> tuple[dict[str, Position], list[tuple[str, str]]]:
+    return ({vp: tuple(float(c) for c in graph.positions[i]) for vp, i in graph.index.items()},
+            list(graph.graph.edges()))
+
+
+def _dataset_maps(results: Path, records: list[dict], root: Path, dataset: Any, split: str | None
+                  ) -> list[EpisodeMap]:
+    """Episode maps of a non-R2R run: ground truth from ``dataset.load``, metrics from ``dataset.score``."""
+    from harness_adapters.analysis.ground_truth import GroundTruth, submission_triples
+
+    truth = GroundTruth(root, dataset)
+    splits = [split] if split else truth.splits()
+    if not splits:
+        raise FileNotFoundError(f"no {dataset.name} annotation files under {root / dataset.data_subdir}")
+    by_id: dict[str, dict] = {}
+    for name in splits:
+        for instr_id, item in truth.by_id(name).items():
+            by_id.setdefault(instr_id, item)
+    layouts: dict[str, tuple[dict[str, Position], list[tuple[str, str]]]] = {}
+    maps = []
+    for record in records:
+        instr_id = str(record["instr_id"])
+        item = by_id.get(instr_id)
+        if item is None:
+            raise KeyError(f"episode {instr_id} is in no {dataset.name} annotation file ({', '.join(splits)}) "
+                           f"under {root / dataset.data_subdir}")
+        scan = item["scan"]
+        if record.get("scan", scan) != scan:
+            raise ValueError(f"{results}: episode {instr_id}: scan {record['scan']!r} is not the episode's {scan}")
+        trajectory = record.get("trajectory") or record["path"]
+        nested = nested_path(trajectory)
+        pred = record.get("pred_obj_id")
+        metrics: dict[str, float] = {}
+        if dataset.has_gt(item):
+            scored = truth.score(item, {"instr_id": instr_id, "trajectory": nested, "pred_obj_id": pred,
+                                        "submission": record.get("submission") or submission_triples(nested)},
+                                 results)
+            metrics = _episode_metrics(scored)
+        if scan not in layouts:
+            layouts[scan] = _scan_layout(truth.connectivity.graph(scan))
+        positions, edges = layouts[scan]
+        maps.append(EpisodeMap(
+            instr_id=instr_id, scan=scan, positions=positions, edges=edges, gt_path=list(item["path"]),
+            agent_path=nested, instruction=item.get("instruction", ""), metrics=metrics,
+            goal_viewpoints=tuple(item.get("goal_viewpoints", ())), target_object=item.get("obj_id"),
+            pred_obj_id=pred if isinstance(pred, str) else None,
+        ))
+    return maps
+
+
 def plot_results(
     results_path: str | Path,
     data_dir: str | Path,
@@ -469,6 +561,7 @@ def plot_results(
     split: str | None = None,
     instr_ids: Sequence[str] | None = None,
     progress: bool = False,
+    dataset: str | None = None,
 ) -> list[Path]:
     """Write ``{output}/{instr_id}.png`` for the chosen episodes of a results file; returns the paths.
 
@@ -479,7 +572,7 @@ def plot_results(
 
     out = Path(output)
     written = []
-    maps = episode_maps_from_results(results_path, data_dir, episodes, split, instr_ids)
+    maps = episode_maps_from_results(results_path, data_dir, episodes, split, instr_ids, dataset)
     for episode in tqdm(maps, desc="episode maps", unit="map", disable=None if progress else True):
         written.append(plot_episode_map(episode, out / f"{episode.instr_id}.png"))
     return written

@@ -1,8 +1,12 @@
 """The ``tagavlm`` console script: one argparse subcommand per module.
 
 Each entry of :data:`SUBCOMMANDS` names a ``module:function`` that adds a subparser and sets
-``func`` (``func(args) -> int``). Modules keep heavy imports (torch, transformers) inside the
-command's function, so ``tagavlm --help`` and ``tagavlm eval`` with a baseline stay fast.
+``func`` (``func(args) -> int``); a subcommand is one module of this package (``render.py`` holds the
+two rendering commands, ``eval`` lives in ``builtin/evaluate.py``). The only entry points are the
+``tagavlm`` console script and ``python -m harness_adapters.cli`` (what launchers run); a command
+raises its errors and :func:`main` is the single place that prints them. Modules keep heavy imports
+(torch, transformers) inside the command's function, so ``tagavlm --help`` and ``tagavlm eval`` with a
+baseline stay fast.
 """
 from __future__ import annotations
 
@@ -20,11 +24,11 @@ SUBCOMMANDS = (
     "harness_adapters.cli.list_adapters:add_list_adapters_command",  # list-adapters
     "harness_adapters.cli.convert:add_convert_command",  # convert
     "harness_adapters.cli.demo:add_demo_command",  # demo
-    "harness_adapters.cli.demo:add_plot_command",  # plot
-    "harness_adapters.cli.demo:add_decisions_command",  # decisions
-    "harness_adapters.cli.demo:add_outcomes_command",  # outcomes
+    "harness_adapters.cli.plot:add_plot_command",  # plot
+    "harness_adapters.cli.decisions:add_decisions_command",  # decisions
+    "harness_adapters.cli.outcomes:add_outcomes_command",  # outcomes
     "harness_adapters.cli.compare:add_compare_command",  # compare
-    "harness_adapters.cli.train:add_build_sap_command",  # build-sap
+    "harness_adapters.cli.build_sap:add_build_sap_command",  # build-sap
     "harness_adapters.cli.train:add_train_command",  # train
     "harness_adapters.cli.render:add_render_views_command",  # render-views
     "harness_adapters.cli.render:add_downsize_skybox_command",  # downsize-skybox

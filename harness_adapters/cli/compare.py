@@ -4,10 +4,16 @@
         --name random --name shortest --name duet --name mapgpt --reference random \\
         --data-dir $DATA --output runs/compare
 
-Prints one table per split (TL, NE, OSR, SR, SPL, nDTW, SDTW, CLS, episodes) and, against the
-reference, the SR / SPL differences with paired bootstrap 95% intervals over paths and McNemar's
-test; with ``--output`` also writes compare.json, compare.md and compare.png there
-(:mod:`harness_adapters.analysis.compare`).
+    tagavlm compare runs/reverie_random runs/reverie_shortest DUET/preds/submit_val_unseen.json \
+        --dataset reverie --data-dir $DATA
+
+Prints one table per dataset and split (R2R / R4R: TL, NE, OSR, SR, SPL, nDTW, SDTW, CLS; REVERIE:
+TL, OSR, SR, SPL, RGS, RGSPL; then episodes) and, against the reference, the SR / SPL (REVERIE: and
+RGS) differences with paired bootstrap 95% intervals over paths and McNemar's test; with
+``--output`` also writes compare.json, compare.md and compare.png there
+(:mod:`harness_adapters.analysis.compare`). ``--dataset`` (default R2R) is the dataset of inputs that
+do not record one; a run folder's ``run.json`` says its own, and one that differs from an explicit
+``--dataset`` is refused.
 """
 from __future__ import annotations
 
@@ -25,7 +31,8 @@ def add_compare_command(subparsers: argparse._SubParsersAction) -> argparse.Argu
         "compare",
         help="agents' results side by side, with paired bootstrap intervals and McNemar's test",
         description="Compare runs of tagavlm eval, DUET predictions (submit_/detail_{split}.json), MapGPT saved "
-                    "predictions (case_InstrID_*.json) and R2R leaderboard submissions on the same episodes.",
+                    "predictions (case_InstrID_*.json) and R2R / R4R / REVERIE leaderboard submissions on the "
+                    "same episodes.",
     )
     parser.add_argument("inputs", nargs="+", type=Path, metavar="RUN_OR_FILE",
                         help="a run folder / results.jsonl, a DUET or submission JSON, a MapGPT preds folder or file")
@@ -36,8 +43,12 @@ def add_compare_command(subparsers: argparse._SubParsersAction) -> argparse.Argu
     parser.add_argument("--split", default=None,
                         help="split of inputs that do not record it (MapGPT predictions, submissions not named "
                              "submit_{split}.json)")
+    parser.add_argument("--dataset", default=None, metavar="NAME",
+                        help="r2r, r4r or reverie: the dataset of inputs that do not record one (default: r2r; "
+                             "a run folder's run.json names its own)")
     parser.add_argument("--data-dir", type=Path, default=None, dest="data_dir",
-                        help="folder with r2r/ and connectivity/ (needed to score anything but our runs)")
+                        help="folder with the dataset's annotations (r2r/, r4r/ or reverie/) and connectivity/ "
+                             "(needed to score anything but our runs)")
     parser.add_argument("--output", type=Path, default=None, help="folder for compare.json, compare.md, compare.png")
     parser.add_argument("--intersect", action="store_true",
                         help="compare on the episodes every agent has instead of refusing different episode sets")
@@ -65,7 +76,7 @@ def run_compare_command(args: argparse.Namespace) -> int:
         check_resamples(args.resamples)
     except ValueError as exc:
         raise ConfigError(f"--{exc}") from None
-    scorer = Scorer(args.data_dir)
+    scorer = Scorer(args.data_dir, args.dataset)
     agents = [load_results(path, args.split, name=names[i] if i < len(names) else None, scorer=scorer)
               for i, path in enumerate(args.inputs)]
     results = compare(agents, args.reference, args.intersect, args.resamples, args.seed)

@@ -20,7 +20,7 @@ import pytest
 
 from harness_adapters.analysis import plotting
 from harness_adapters.cli import BUG_REPORT_LINE, EXIT_BROKEN_PIPE, EXIT_BUG, list_adapters
-from harness_adapters.cli.demo import DEFAULT_PLOT_EPISODES
+from harness_adapters.cli.plot import DEFAULT_PLOT_EPISODES
 from harness_adapters.synthetic import WorldConfig, generate_world
 from tagavlm_plugin.checkpoints import CheckpointError
 from tagavlm_plugin.config_utils import ConfigError

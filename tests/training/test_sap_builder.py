@@ -181,7 +181,7 @@ def test_bad_augmentation_entry_names_the_augmentation_file(tmp_path, data_dir):
 
 
 def test_build_sap_command_line(tmp_path, data_dir, capsys):
-    from harness_adapters.cli.train import main
+    from harness_adapters.cli import main
 
     out = tmp_path / "cli"
     argv = ["build-sap", "--data-dir", str(data_dir), "--split", "val_seen", "--max-instructions", "3",
