@@ -5,7 +5,10 @@ only in luck, so they are a poor guide when a model is being improved. This prob
 single-step questions it was trained on — the prompt of a ground-truth prefix, answered by every
 answer of its valid action space — and counts how often the best-scored answer is the label. The
 score of an answer is the summed log-probability of its tokens after the prompt, exactly what the
-agent's constrained decoding compares, so an answer the agent would pick is the answer counted here.
+agent's constrained decoding compares, so an answer the agent would pick is the answer counted here. The scorer is the agent's
+(``tagavlm_plugin.decoding.AnswerScorer``, the constrained decoder's): ``tagavlm decisions --device
+--dtype`` puts the model on any device in float32, bfloat16 or float16, and answers are scored in
+float32 whatever the weights' dtype, as in the agent.
 
 Each decision is counted once per *mode*: ``images`` (as trained), ``blank`` (every node image
 replaced by black pixels: how much of the accuracy the images carry), ``no_distances`` (all node
@@ -202,7 +205,8 @@ def probe_checkpoint(checkpoint: str | Path, data_dir: str | Path, split: str, i
 
     if dtype not in TORCH_DTYPES:
         raise ValueError(f"dtype: {dtype!r} is not one of {list(TORCH_DTYPES)}")
-    model, tokenizer = load_tagavlm(Path(checkpoint), device=device)
+    # loaded in ``dtype`` (as the agent loads it: never a float32 copy first), then placed on ``device``
+    model, tokenizer = load_tagavlm(Path(checkpoint), torch_dtype=TORCH_DTYPES[dtype], device=device)
     model = model.to(device=torch.device(device), dtype=TORCH_DTYPES[dtype])
     store = open_image_store(image_store_config)
     with tempfile.TemporaryDirectory() as tmp:

@@ -143,3 +143,95 @@ def test_cli_writes_the_report(setup, tmp_path, capsys):
     assert main(["decisions", "--checkpoint", str(checkpoint), "--data-dir", str(world.root), "--modes", "eyes"]) == 2
     assert "eyes not in images, blank, no_distances, no_instruction" in capsys.readouterr().err
     assert main(["decisions", "--checkpoint", str(checkpoint), "--data-dir", str(tmp_path)]) == 2
+
+
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_cli_choices_are_the_agents_constrained_decoders_on_that_dtype(setup, tmp_path, monkeypatch, dtype):
+    """``tagavlm decisions --device cpu --dtype D`` counts as correct exactly the samples on which the
+    agent's own decoder (``ConstrainedDecoder``: ``AnswerScorer`` with a KV cache, the model in D) picks
+    the label; and, sample by sample, decisions' scorer picks what that decoder picks."""
+    import dataclasses
+
+    from harness_adapters.demo.pipeline import load_demo_config
+    from tagavlm_plugin.agent import TORCH_DTYPES
+    from tagavlm_plugin.checkpoints import load_tagavlm
+    from tagavlm_plugin.decoding import ConstrainedDecoder, DecodingContext
+    from tagavlm_plugin.prompt import ANSWER_END
+    from tagavlm_plugin.training.collator import SapCollator
+    from tagavlm_plugin.training.dataset import SapDataset
+
+    world, _, model, tokenizer, store = setup
+    checkpoint = tmp_path / "ckpt"
+    model.save_pretrained(str(checkpoint))
+    tokenizer.save_pretrained(str(checkpoint))
+    overrides = ["prompt.system_prompt=Navigate."]
+    out = tmp_path / "decisions.json"
+    seen = set()
+    original = decisions._answer_log_probs
+
+    def spy(model_, batch, blank, no_distances):
+        seen.add((next(model_.parameters()).dtype, str(next(model_.parameters()).device)))
+        return original(model_, batch, blank, no_distances)
+
+    monkeypatch.setattr(decisions, "_answer_log_probs", spy)
+    assert main(["decisions", "--checkpoint", str(checkpoint), "--data-dir", str(world.root), "--split", "val_unseen",
+                 "--samples", str(SAMPLES), "--max-instructions", "2", "--modes", "images", "--output", str(out),
+                 "--device", "cpu", "--dtype", dtype, "--no-progress", *(f"--set={o}" for o in overrides)]) == 0
+    counted = json.loads(out.read_text())["accuracy"]["images"]
+    monkeypatch.setattr(decisions, "_answer_log_probs", original)
+    assert seen == {(TORCH_DTYPES[dtype], "cpu")}  # the model the CLI scored with is in --dtype on --device
+
+    sap = tmp_path / "sap"
+    build_sap(SapBuildConfig(sources=(r2r_split_source(world.root, "val_unseen"),), max_instructions=2), sap)
+    loaded, _ = load_tagavlm(checkpoint, torch_dtype=TORCH_DTYPES[dtype], device="cpu")
+    assert next(loaded.parameters()).dtype == TORCH_DTYPES[dtype]
+    collator = SapCollator.for_model(tokenizer, loaded.config, store, max_length=1 << 20)
+    processor = collator.processor
+    decoder = ConstrainedDecoder(DecodingContext(
+        model=loaded, tokenizer=tokenizer, processor=processor, device=torch.device("cpu"),
+        vocab_limit=int(loaded.config.text_config.vocab_size), end_id=tokenizer.convert_tokens_to_ids("<|im_end|>"),
+        pad_id=int(processor.pad_token_id), suppressed=[],
+        answer_tokens=lambda a: processor.encode_text(a + ANSWER_END)))
+    dataset = SapDataset([sap], load_demo_config(None, overrides).prompt)
+    right = {"stop": [0, 0], "move": [0, 0]}
+    try:
+        assert len(dataset) <= SAMPLES  # every sample is probed: the counts do not depend on the draw
+        for index in range(len(dataset)):
+            example = dataset[index]
+            prompt = example.prompt
+            inputs = collator([dataclasses.replace(example, answer="")]).model_inputs("cpu")  # the prompt alone
+            inputs["pixel_values"] = inputs["pixel_values"].to(loaded.dtype)
+            with torch.no_grad():
+                chosen = decoder.decide(inputs, [prompt])[0][0]
+            targets = list(prompt.valid_targets.values())
+            answers = [prompt.answer_text(t) for t in targets]
+            variants = [dataclasses.replace(example, answer=a) for a in answers]
+            scores = decisions._answer_log_probs(loaded, collator(variants), False, False)
+            best = max(range(len(answers)), key=lambda i: (scores[i], -i))
+            assert prompt.answer_text(prompt.valid_actions[chosen]) == answers[best], (index, dtype)
+            kind = "stop" if targets[answers.index(example.answer)] is None else "move"
+            right[kind][0] += 1
+            right[kind][1] += int(answers[best] == example.answer)
+    finally:
+        dataset.close()
+    for kind, (n, correct) in right.items():
+        assert counted[kind]["n"] == n and counted[kind]["accuracy"] == pytest.approx(correct / n), kind
+
+
+def test_cli_device_and_dtype_are_checked_before_loading(setup, tmp_path, capsys):
+    from harness_adapters.cli.decisions import DTYPES
+    from tagavlm_plugin.agent import TORCH_DTYPES
+
+    assert list(DTYPES) == list(TORCH_DTYPES)
+    world = setup[0]
+    base = ["decisions", "--checkpoint", str(tmp_path / "missing"), "--data-dir", str(world.root)]
+    assert main([*base, "--device", "gpu0"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("tagavlm decisions: error: --device: 'gpu0' is not a torch device") and err.count("\n") == 1
+    if not torch.cuda.is_available():
+        assert main([*base, "--device", "cuda"]) == 2
+        assert capsys.readouterr().err == ("tagavlm decisions: error: --device cuda: CUDA is not available on this "
+                                           "machine (use --device cpu)\n")
+    with pytest.raises(SystemExit):
+        main([*base, "--dtype", "float64"])  # argparse's choices: exit 2 with the usage line
+    assert "invalid choice: 'float64'" in capsys.readouterr().err
