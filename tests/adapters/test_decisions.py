@@ -145,8 +145,12 @@ def test_cli_writes_the_report(setup, tmp_path, capsys):
     assert main(["decisions", "--checkpoint", str(checkpoint), "--data-dir", str(tmp_path)]) == 2
 
 
-@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
-def test_cli_choices_are_the_agents_constrained_decoders_on_that_dtype(setup, tmp_path, monkeypatch, dtype):
+CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+
+
+@pytest.mark.parametrize("device, dtype", [("cpu", "float32"), ("cpu", "bfloat16"),
+                                           pytest.param("cuda", "bfloat16", marks=CUDA)])
+def test_cli_choices_are_the_agents_constrained_decoders_on_that_dtype(setup, tmp_path, monkeypatch, device, dtype):
     """``tagavlm decisions --device cpu --dtype D`` counts as correct exactly the samples on which the
     agent's own decoder (``ConstrainedDecoder``: ``AnswerScorer`` with a KV cache, the model in D) picks
     the label; and, sample by sample, decisions' scorer picks what that decoder picks."""
@@ -176,19 +180,21 @@ def test_cli_choices_are_the_agents_constrained_decoders_on_that_dtype(setup, tm
     monkeypatch.setattr(decisions, "_answer_log_probs", spy)
     assert main(["decisions", "--checkpoint", str(checkpoint), "--data-dir", str(world.root), "--split", "val_unseen",
                  "--samples", str(SAMPLES), "--max-instructions", "2", "--modes", "images", "--output", str(out),
-                 "--device", "cpu", "--dtype", dtype, "--no-progress", *(f"--set={o}" for o in overrides)]) == 0
+                 "--device", device, "--dtype", dtype, "--no-progress", *(f"--set={o}" for o in overrides)]) == 0
     counted = json.loads(out.read_text())["accuracy"]["images"]
     monkeypatch.setattr(decisions, "_answer_log_probs", original)
-    assert seen == {(TORCH_DTYPES[dtype], "cpu")}  # the model the CLI scored with is in --dtype on --device
+    on = str(torch.device(device, 0) if device == "cuda" else torch.device(device))
+    assert seen == {(TORCH_DTYPES[dtype], on)}  # the model the CLI scored with is in --dtype on --device
 
     sap = tmp_path / "sap"
     build_sap(SapBuildConfig(sources=(r2r_split_source(world.root, "val_unseen"),), max_instructions=2), sap)
-    loaded, _ = load_tagavlm(checkpoint, torch_dtype=TORCH_DTYPES[dtype], device="cpu")
+    loaded, _ = load_tagavlm(checkpoint, torch_dtype=TORCH_DTYPES[dtype], device=device)
+    loaded = loaded.to(device)
     assert next(loaded.parameters()).dtype == TORCH_DTYPES[dtype]
     collator = SapCollator.for_model(tokenizer, loaded.config, store, max_length=1 << 20)
     processor = collator.processor
     decoder = ConstrainedDecoder(DecodingContext(
-        model=loaded, tokenizer=tokenizer, processor=processor, device=torch.device("cpu"),
+        model=loaded, tokenizer=tokenizer, processor=processor, device=torch.device(device),
         vocab_limit=int(loaded.config.text_config.vocab_size), end_id=tokenizer.convert_tokens_to_ids("<|im_end|>"),
         pad_id=int(processor.pad_token_id), suppressed=[],
         answer_tokens=lambda a: processor.encode_text(a + ANSWER_END)))
@@ -199,7 +205,7 @@ def test_cli_choices_are_the_agents_constrained_decoders_on_that_dtype(setup, tm
         for index in range(len(dataset)):
             example = dataset[index]
             prompt = example.prompt
-            inputs = collator([dataclasses.replace(example, answer="")]).model_inputs("cpu")  # the prompt alone
+            inputs = collator([dataclasses.replace(example, answer="")]).model_inputs(device)  # the prompt alone
             inputs["pixel_values"] = inputs["pixel_values"].to(loaded.dtype)
             with torch.no_grad():
                 chosen = decoder.decide(inputs, [prompt])[0][0]
