@@ -24,7 +24,7 @@ Against a reference agent, on the same episodes, each agent gets the SR and SPL 
 differences with a paired bootstrap 95% interval that resamples *paths*: a path's three instructions
 share a start, goal and house, so their outcomes are correlated and resampling instructions would
 give intervals that are too narrow (REVERIE: every instruction of a ``path_id``, whatever its object).
-McNemar's test on SR is added (exact binomial when fewer than
+McNemar's test on SR (on REVERIE also on RGS) is added (exact binomial when fewer than
 :data:`MCNEMAR_EXACT_BELOW` episodes are discordant, else chi-square with continuity correction);
 it treats episodes as independent, so the bootstrap interval is the figure to trust. Agents whose
 episode sets differ from the reference's are refused (the message counts and names the missing
@@ -171,6 +171,9 @@ class SplitComparison:
     paired: dict[str, dict[str, Interval]] = field(default_factory=dict)
     """agent (not the reference) -> ``SR`` / ``SPL`` -> :class:`Interval`."""
     mcnemar: dict[str, McNemar] = field(default_factory=dict)
+    """agent (not the reference) -> McNemar's test on SR."""
+    mcnemar_rgs: dict[str, McNemar] = field(default_factory=dict)
+    """On a grounding dataset: agent -> McNemar's test on RGS (naming the target is 0/1 too)."""
     dropped: dict[str, int] = field(default_factory=dict)
     """With ``intersect``: agent -> episodes left out because another agent lacks them."""
     dataset: str = DEFAULT_DATASET
@@ -187,6 +190,8 @@ class SplitComparison:
             "mcnemar": {a: t.to_dict() for a, t in self.mcnemar.items()},
             "dropped": self.dropped,
         }
+        if self.mcnemar_rgs:
+            out["mcnemar_rgs"] = {a: t.to_dict() for a, t in self.mcnemar_rgs.items()}
         if self.dataset != DEFAULT_DATASET:  # R2R's compare.json stays as it was
             out = {"dataset": self.dataset, **out}
         return out
@@ -666,6 +671,9 @@ def compare_split(agents: Sequence[AgentResults], reference: str, intersect: boo
             intervals[column] = Interval(diff, low, high)
         result.paired[agent.name] = intervals
         result.mcnemar[agent.name] = mcnemar(ref_values["success"], [agent.episodes[i]["success"] for i in ids])
+        if GROUNDING_PAIRED in paired:
+            key = GROUNDING_PAIRED[1]
+            result.mcnemar_rgs[agent.name] = mcnemar(ref_values[key], [agent.episodes[i][key] for i in ids])
     return result
 
 
@@ -727,10 +735,15 @@ def split_markdown(result: SplitComparison) -> str:
         paired = [c for c, _ in paired_metrics(result.dataset)]
         stats = [[a, *(iv[c].text() for c in paired), f"{result.mcnemar[a].b}/{result.mcnemar[a].c}",
                   _p_text(result.mcnemar[a].p_value), result.mcnemar[a].test]
+                 + ([f"{result.mcnemar_rgs[a].b}/{result.mcnemar_rgs[a].c}", _p_text(result.mcnemar_rgs[a].p_value)]
+                    if result.mcnemar_rgs else [])
                  for a, iv in result.paired.items()]
+        rgs_header = ["RGS b/c", "p (RGS)"] if result.mcnemar_rgs else []
+        also = "; and on RGS (b = only the reference named the target)" if result.mcnemar_rgs else ""
         lines += ["", f"Difference from {result.reference} (x100, paired bootstrap {CONFIDENCE:.0%} interval over "
-                  "paths); McNemar on SR (b = only the reference succeeded, c = only the agent):", "",
-                  _markdown(["agent", *(f"Δ{c} [95% CI]" for c in paired), "McNemar b/c", "p", "test"], stats)]
+                  f"paths); McNemar on SR (b = only the reference succeeded, c = only the agent){also}:", "",
+                  _markdown(["agent", *(f"Δ{c} [95% CI]" for c in paired), "McNemar b/c", "p", "test", *rgs_header],
+                            stats)]
     return "\n".join(lines)
 
 

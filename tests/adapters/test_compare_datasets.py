@@ -117,6 +117,8 @@ def test_reverie_compare_table_and_paired_rgs_from_first_principles(reverie, run
     rgs = result.paired["navigator"]["RGS"]
     assert (rgs.diff, rgs.low, rgs.high) == (-100.0, -100.0, -100.0)
     assert result.paired["navigator"]["SR"].diff == 0.0 and result.mcnemar["navigator"].b == 0
+    assert (result.mcnemar_rgs["navigator"].b, result.mcnemar_rgs["navigator"].c) == (n, 0)
+    assert result.mcnemar_rgs["navigator"].p_value == pytest.approx(2.0 ** (1 - n))  # exact: 2 x (1/2)^n
     assert result.paired["stopper"]["SR"].diff == pytest.approx(stop_sr - 100.0)
     assert result.mcnemar["stopper"].b == n - sum(start_seen) and result.mcnemar["stopper"].c == 0
     text = to_markdown([result])
@@ -124,7 +126,10 @@ def test_reverie_compare_table_and_paired_rgs_from_first_principles(reverie, run
     header = text.splitlines()[2]
     assert [cell.strip() for cell in header.strip("|").split("|")] == ["agent", "TL", "OSR", "SR", "SPL", "RGS",
                                                                         "RGSPL", "episodes"]
-    assert "ΔRGS [95% CI]" in text and "nDTW" not in text
+    stats_header = next(line for line in text.splitlines() if line.startswith("| agent") and "McNemar" in line)
+    assert [cell.strip() for cell in stats_header.strip("|").split("|")] == [
+        "agent", "ΔSR [95% CI]", "ΔSPL [95% CI]", "ΔRGS [95% CI]", "McNemar b/c", "p", "test", "RGS b/c", "p (RGS)"]
+    assert "nDTW" not in text
 
 
 def test_reverie_bootstrap_resamples_whole_paths(reverie, runs):
@@ -158,6 +163,7 @@ def test_reverie_duet_and_leaderboard_files_score_like_our_run(reverie, runs, tm
     saved = json.loads(paths["json"].read_text())
     assert saved["splits"][0]["dataset"] == "reverie" and saved["inputs"][1]["dataset"] == "reverie"
     assert set(saved["splits"][0]["paired"]["duet"]) == {"SR", "SPL", "RGS"}
+    assert saved["splits"][0]["mcnemar_rgs"]["nothing"]["b"] == EPISODES
 
 
 def _refusal(fn) -> str:
