@@ -5,10 +5,10 @@ only in luck, so they are a poor guide when a model is being improved. This prob
 single-step questions it was trained on — the prompt of a ground-truth prefix, answered by every
 answer of its valid action space — and counts how often the best-scored answer is the label. The
 score of an answer is the summed log-probability of its tokens after the prompt, exactly what the
-agent's constrained decoding compares, so an answer the agent would pick is the answer counted here. The scorer is the agent's
-(``tagavlm_plugin.decoding.AnswerScorer``, the constrained decoder's): ``tagavlm decisions --device
---dtype`` puts the model on any device in float32, bfloat16 or float16, and answers are scored in
-float32 whatever the weights' dtype, as in the agent.
+agent's constrained decoding compares, so an answer the agent would pick is the answer counted here.
+The scorer is the agent's (``tagavlm_plugin.decoding.AnswerScorer``, the constrained decoder's):
+``tagavlm decisions --device --dtype`` puts the model on any device in float32, bfloat16 or float16,
+and answers are scored in float32 whatever the weights' dtype, as in the agent.
 
 Each decision is counted once per *mode*: ``images`` (as trained), ``blank`` (every node image
 replaced by black pixels: how much of the accuracy the images carry), ``no_distances`` (all node

@@ -534,6 +534,9 @@ def _dataset_maps(results: Path, records: list[dict], root: Path, dataset: Any, 
             raise ValueError(f"{results}: episode {instr_id}: scan {record['scan']!r} is not the episode's {scan}")
         trajectory = record.get("trajectory") or record["path"]
         nested = nested_path(trajectory)
+        if dataset.grounding and "pred_obj_id" not in record:
+            raise ValueError(f"{results}: episode {instr_id} has no 'pred_obj_id' (a {dataset.name} record names "
+                             "its predicted object, null for none)")
         pred = record.get("pred_obj_id")
         metrics: dict[str, float] = {}
         if dataset.has_gt(item):

@@ -279,6 +279,12 @@ def test_reverie_outcomes_count_grounding(reverie, runs, tmp_path):
     assert oracle.to_json()["counts"]["grounded"] == n
     run = run_cli(["outcomes", "--results", runs.navigator / "results.jsonl", "--data-dir", reverie.root])
     assert run.returncode == 0 and "named no object" in run.stdout
+    record = json.loads((runs.oracle / "results.jsonl").read_text().splitlines()[0])
+    record.pop("pred_obj_id")
+    bare = _run(tmp_path / "bare", reverie.root, "bare", [record])
+    run = run_cli(["outcomes", "--results", bare / "results.jsonl", "--data-dir", reverie.root])
+    assert run.returncode == 2 and f"episode {record['instr_id']} has no 'pred_obj_id'" in run.stderr
+    assert run.stderr.count("\n") == 1
 
 
 # --------------------------------------------------------------------------- R4R
