@@ -263,8 +263,9 @@ def draw_episode_map(episode: EpisodeMap, dpi: int = DEFAULT_DPI) -> "Figure":
     stop = xy[flatten_path(episode.agent_path)[-1]]
     ax.scatter(*start, marker="s", s=90, color=COLOURS["start"], zorder=6)
     if views:
-        ax.scatter([xy[v][0] for v in views], [xy[v][1] for v in views], marker="D", s=70, facecolors="none",
-                   edgecolors=COLOURS["target_views"], linewidths=2.0, zorder=5)
+        # hollow and above the goal star, so the ground-truth end (one of them) shows both marks
+        ax.scatter([xy[v][0] for v in views], [xy[v][1] for v in views], marker="D", s=170, facecolors="none",
+                   edgecolors=COLOURS["target_views"], linewidths=2.0, zorder=6.5)
     if has_goal:
         if not object_goal:
             ax.add_patch(plt.Circle(goal, SUCCESS_RADIUS_M, fill=False, ls=":", lw=1.2, color=COLOURS["goal"],
