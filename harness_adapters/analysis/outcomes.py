@@ -46,6 +46,9 @@ GROUNDING_ROWS: tuple[tuple[str, str, str], ...] = (
 )
 """The rows added on a grounding dataset (REVERIE); in ``to_json`` only when counted."""
 ALL_ROWS = ROWS + GROUNDING_ROWS
+OBJECT_GOAL_LABELS = {"failed_oracle_success": "failures that passed a viewpoint that sees the target"}
+"""Labels of :data:`ROWS` read differently when the goal is an object (REVERIE's oracle success is
+passing a viewpoint from which the target is visible, not coming within a radius)."""
 
 DENOMINATOR_LABELS = {"gt_moves": "gt moves", "entered_goal_room": "episodes that entered it",
                       "success": "successes"}
@@ -101,6 +104,8 @@ def markdown(reports: Sequence[tuple[str, OutcomeReport]]) -> str:
     if not reports:
         raise ValueError("markdown: no reports to show")
     rows = [r for r in ALL_ROWS if any(getattr(rep, r[0]) is not None for _, rep in reports)]
+    if all(rep.grounded is not None for _, rep in reports):  # every column an object-goal dataset
+        rows = [(name, OBJECT_GOAL_LABELS.get(name, label), of) for name, label, of in rows]
     lines = ["| outcome | of | " + " | ".join(name for name, _ in reports) + " |",
              "| --- | --- | " + " | ".join("---:" for _ in reports) + " |"]
     for field_name, label, denominator in rows:
@@ -188,4 +193,5 @@ def episode_outcomes(results_path: str | Path, data_dir: str | Path, split: str 
     return report
 
 
-__all__ = ["ALL_ROWS", "DENOMINATOR_LABELS", "GROUNDING_ROWS", "OutcomeReport", "episode_outcomes", "markdown", "ROWS"]
+__all__ = ["ALL_ROWS", "DENOMINATOR_LABELS", "GROUNDING_ROWS", "OBJECT_GOAL_LABELS", "OutcomeReport",
+           "episode_outcomes", "markdown", "ROWS"]

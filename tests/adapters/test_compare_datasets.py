@@ -277,6 +277,8 @@ def test_reverie_outcomes_count_grounding(reverie, runs, tmp_path):
     assert "| named the target object (RGS) | episodes | 100.0 (24) | 0.0 (0) |" in table
     assert "| successes that named another object or none | successes | 0.0 (0) | 100.0 (24) |" in table
     assert oracle.to_json()["counts"]["grounded"] == n
+    assert "| failures that passed a viewpoint that sees the target | failures |" in table
+    assert "success radius" not in table
     run = run_cli(["outcomes", "--results", runs.navigator / "results.jsonl", "--data-dir", reverie.root])
     assert run.returncode == 0 and "named no object" in run.stdout
     record = json.loads((runs.oracle / "results.jsonl").read_text().splitlines()[0])
