@@ -34,7 +34,8 @@ MODES = ("images", "blank", "no_distances", "no_instruction")
 """What the model sees: as trained, all images black, all node distances zero, an empty instruction."""
 DEFAULT_MODES = ("images", "blank", "no_distances")
 """The modes of ``tagavlm decisions`` unless ``--modes`` names others."""
-KINDS = ("stop", "move", "move_cross_room", "move_within_room")
+KINDS = ("stop", "move", "move_cross_room", "move_within_room", "object")
+"""Decision kinds counted; ``object``: a REVERIE grounding sample (which visible object is the target)."""
 
 
 @dataclass
@@ -137,7 +138,7 @@ def probe_decisions(model: Any, tokenizer: Any, image_store: Any, sap_paths: Seq
 
     from tagavlm_plugin.progress import ProgressLines
     from tagavlm_plugin.training.collator import SapCollator
-    from tagavlm_plugin.training.dataset import SapDataset
+    from tagavlm_plugin.training.dataset import GroundingExample, SapDataset
 
     modes = check_modes(modes)
     if max_samples < 1:
@@ -156,13 +157,15 @@ def probe_decisions(model: Any, tokenizer: Any, image_store: Any, sap_paths: Seq
                                           disable=None if progress else True), start=1):
             example = dataset[index]
             prompt = example.prompt
-            targets = list(prompt.valid_targets.values())  # stop (None) first
+            grounding = isinstance(example, GroundingExample)
+            # a grounding sample is scored over its objects, a navigation one over stop (first) and the nodes
+            targets = [obj.obj_id for obj in prompt.objects] if grounding else list(prompt.valid_targets.values())
             answers = [prompt.answer_text(t) for t in targets]
             label = answers.index(example.answer)
             variants = [dataclasses.replace(example, answer=a) for a in answers]
             bare = dataset.render(example.sample, instruction="") if "no_instruction" in modes else None
-            kinds = ["stop"] if targets[label] is None else ["move"]
-            if rooms is not None and targets[label] is not None:
+            kinds = ["object"] if grounding else ["stop"] if targets[label] is None else ["move"]
+            if rooms is not None and not grounding and targets[label] is not None:
                 here = rooms[(example.scan, example.sample.viewpoint)]
                 there = rooms[(example.scan, targets[label])]
                 kinds.append("move_cross_room" if here != there else "move_within_room")

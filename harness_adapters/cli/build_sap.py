@@ -12,9 +12,10 @@ trains on them.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 from typing import Callable
+
+from tagavlm_plugin.config_utils import ConfigError
 
 
 def add_build_sap_command(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -53,18 +54,14 @@ def run_build_sap_command(args: argparse.Namespace) -> int:
         dataset_split_source,
     )
 
+    # Errors go to the CLI's single handler (tagavlm build-sap: error: ..., exit 2).
     if len(args.aug) != len(args.aug_connectivity):
-        print(f"tagavlm build-sap: error: {len(args.aug)} --aug file(s) but {len(args.aug_connectivity)} "
-              "--aug-connectivity folder(s); give one folder per file", file=sys.stderr)
-        return 2
-    try:
-        sources = [dataset_split_source(args.data_dir, split, args.dataset) for split in (args.splits or ["train"])]
-        sources += [augmentation_source(file, conn, f"aug_{i}_{Path(file).stem}")
-                    for i, (file, conn) in enumerate(zip(args.aug, args.aug_connectivity))]
-        config = SapBuildConfig(sources=tuple(sources), max_instructions=args.max_instructions)
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"tagavlm build-sap: error: {exc}", file=sys.stderr)
-        return 2
+        raise ConfigError(f"{len(args.aug)} --aug file(s) but {len(args.aug_connectivity)} --aug-connectivity "
+                          "folder(s); give one folder per file")
+    sources = [dataset_split_source(args.data_dir, split, args.dataset) for split in (args.splits or ["train"])]
+    sources += [augmentation_source(file, conn, f"aug_{i}_{Path(file).stem}")
+                for i, (file, conn) in enumerate(zip(args.aug, args.aug_connectivity))]
+    config = SapBuildConfig(sources=tuple(sources), max_instructions=args.max_instructions)
     bar = None
     progress: Callable[[int, int], None] | None = None
     if not args.no_progress:
@@ -77,9 +74,6 @@ def run_build_sap_command(args: argparse.Namespace) -> int:
             bar.update(1)
     try:
         report = build_sap(config, args.output, progress=progress)
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"tagavlm build-sap: error: {exc}", file=sys.stderr)
-        return 2
     finally:
         if bar is not None:
             bar.close()

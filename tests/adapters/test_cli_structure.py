@@ -86,6 +86,10 @@ def test_no_second_entry_point():
     (["outcomes", "--results", "no/such.jsonl", "--data-dir", "."],
      "tagavlm outcomes: error: results file not found: no/such.jsonl"),
     (["decisions", "--checkpoint", "no/such", "--data-dir", "."], "tagavlm decisions: error: no checkpoint"),
+    (["build-sap", "--data-dir", ".", "--output", "{tmp}/sap", "--aug", "a.json"],
+     "tagavlm build-sap: error: 1 --aug file(s) but 0 --aug-connectivity folder(s)"),
+    (["build-sap", "--data-dir", "{tmp}", "--dataset", "nope", "--output", "{tmp}/sap"],
+     "tagavlm build-sap: error: "),
 ])
 def test_errors_go_through_the_single_handler(argv, message, tmp_path, monkeypatch):
     monkeypatch.chdir(REPO)
@@ -105,4 +109,5 @@ def test_train_refusals_are_raised_not_printed(tmp_path, monkeypatch):
                    "--set", f"checkpoint.output_dir={afile}"])
     assert run.returncode == 2
     assert run.stderr.startswith("tagavlm train: error: checkpoint.output_dir: ") and run.stderr.count("\n") == 1
-    assert "sys.stderr" not in (REPO / "harness_adapters" / "cli" / "train.py").read_text(encoding="utf-8")
+    for module in ("train.py", "build_sap.py"):
+        assert "sys.stderr" not in (REPO / "harness_adapters" / "cli" / module).read_text(encoding="utf-8")

@@ -145,3 +145,60 @@ def test_recipe_trains_navigation_and_grounding_samples_alike(tmp_path, world, s
     losses = [m["loss"] for m in records]
     print(f"grounding only ({len(lines)} samples): losses {losses}")
     assert all(math.isfinite(x) for x in losses) and losses[-1] < losses[0]
+
+
+def test_a_grounding_sample_is_the_prompt_the_agent_builds_at_that_stop(world, parts):
+    """Training and inference see the same grounding prompt: the env's objects at the sample's stop
+    viewpoint, through the agent's own crop rule (largest sighting) and prompt builder."""
+    from harness_adapters.builtin.connectivity import Connectivity
+    from harness_adapters.builtin.env import R2RBatchEnv
+    from harness_adapters.datasets import get_dataset
+    from harness_adapters.observations import from_duet
+    from tagavlm_plugin.grounding import build_grounding_prompt, object_crops
+
+    dataset, _, _ = parts
+    reverie = get_dataset("reverie")
+    connectivity = Connectivity(world)
+    items = reverie.load(world, "train", connectivity)
+    env = R2RBatchEnv(world, "train", connectivity=connectivity, episodes=items,
+                      object_boxes=reverie.object_boxes(world))
+    checked = 0
+    for i in range(len(dataset)):
+        example = dataset[i]
+        if not isinstance(example, GroundingExample):
+            continue
+        item = env.by_instr_id[example.sample.instr_id]
+        env.reset([item])
+        env.teleport(0, item["path"][-1], 0)
+        ob = from_duet(env.observation(0), privileged=False)
+        crops = object_crops(ob.objects, ob.viewpoint, item["instr_id"])
+        agent_prompt = build_grounding_prompt(item["instruction"], crops, GROUNDING,
+                                              normalise=TEST_PROMPT.normalise_instruction)
+        assert agent_prompt.text == example.prompt.text
+        assert agent_prompt.objects == example.prompt.objects
+        checked += 1
+    assert checked > 0
+
+
+def test_decisions_counts_grounding_samples_as_object_decisions(world, sap_dir, tokenizer_dir):
+    from harness_adapters.analysis.decisions import probe_decisions
+    from tagavlm_plugin.modeling import TagaVLMForConditionalGeneration
+
+    tokenizer = AutoTokenizer.from_pretrained(str(tokenizer_dir))
+    config = tiny_config(text={"vocab_size": len(tokenizer), "max_position_embeddings": TINY_MAX_POSITIONS},
+                         image_token_id=image_token_id(tokenizer), star_init="normal")
+    model = TagaVLMForConditionalGeneration(config).eval()
+    store = open_image_store(ImageStoreConfig(kind="views", path=world / "images", ext="png"))
+    dataset = SapDataset([sap_dir], TEST_PROMPT, GROUNDING)
+    try:
+        total = len(dataset)
+        grounding = sum(isinstance(dataset[i], GroundingExample) for i in range(total))
+    finally:
+        dataset.close()
+    report = probe_decisions(model, tokenizer, store, [sap_dir], "train", TEST_PROMPT, max_samples=total,
+                             modes=("images", "blank", "no_instruction"))
+    for mode in ("images", "blank", "no_instruction"):
+        counts = report.counts[mode]
+        assert counts["object"].n == grounding > 0
+        assert counts["stop"].n + counts["move"].n + counts["object"].n == total
+    assert "| object |" in report.markdown()
