@@ -28,7 +28,6 @@ from .connectivity import Connectivity, is_safe_id, read_json_list
 
 R2R_DIRNAME = "r2r"
 R2R_FILE = "R2R_{split}.json"
-R2R_ENC_FILE = "R2R_{split}_enc.json"
 REQUIRED_ITEM_KEYS = ("scan", "path_id", "path", "heading", "instructions")
 MAX_PROBLEMS_SHOWN = 20
 """Problems an :class:`AnnotationError` message lists before it gives the count of the rest."""
@@ -49,25 +48,36 @@ def r2r_dir(data_dir: str | Path) -> Path:
     return Path(data_dir) / R2R_DIRNAME
 
 
-def available_splits(data_dir: str | Path) -> list[str]:
-    """Splits with an annotation file under ``{data_dir}/r2r`` (``R2R_{split}.json`` or ``_enc``)."""
-    folder = r2r_dir(data_dir)
+def annotation_splits(folder: Path, prefix: str) -> list[str]:
+    """Splits with a ``{prefix}_{split}.json`` (or DUET's ``{prefix}_{split}_enc.json``) in ``folder``."""
     if not folder.is_dir():
         return []
     names = set()
-    for path in folder.glob("R2R_*.json"):
-        stem = path.name[len("R2R_"):-len(".json")]
+    for path in folder.glob(f"{prefix}_*.json"):
+        stem = path.name[len(prefix) + 1:-len(".json")]
         names.add(stem[:-len("_enc")] if stem.endswith("_enc") else stem)
     return sorted(names)
+
+
+def find_annotation_file(folder: Path, prefix: str, split: str) -> Path | None:
+    """``folder/{prefix}_{split}_enc.json`` (DUET's, preferred) or ``{prefix}_{split}.json``; None when neither is."""
+    for name in (f"{prefix}_{split}_enc.json", f"{prefix}_{split}.json"):
+        if (folder / name).is_file():
+            return folder / name
+    return None
+
+
+def available_splits(data_dir: str | Path) -> list[str]:
+    """Splits with an annotation file under ``{data_dir}/r2r`` (``R2R_{split}.json`` or ``_enc``)."""
+    return annotation_splits(r2r_dir(data_dir), "R2R")
 
 
 def split_file(data_dir: str | Path, split: str) -> Path:
     """The annotation file of ``split``, preferring DUET's ``_enc`` variant when both exist."""
     folder = r2r_dir(data_dir)
-    for pattern in (R2R_ENC_FILE, R2R_FILE):
-        path = folder / pattern.format(split=split)
-        if path.is_file():
-            return path
+    path = find_annotation_file(folder, "R2R", split)
+    if path is not None:
+        return path
     known = available_splits(data_dir)
     raise ValueError(
         f"unknown split {split!r}: no {folder / R2R_FILE.format(split=split)}"

@@ -36,7 +36,13 @@ import networkx as nx
 from tagavlm_plugin.config_utils import ConfigError
 
 from ..builtin.connectivity import Connectivity
-from ..builtin.episodes import AnnotationError, load_episodes_file, split_file
+from ..builtin.episodes import (
+    AnnotationError,
+    annotation_splits,
+    find_annotation_file,
+    load_episodes_file,
+    split_file,
+)
 from ..builtin.metrics import aggregate
 from ..builtin.run_folder import write_bytes_atomic
 from ..builtin.submission import validate_submission
@@ -180,7 +186,6 @@ def write_r4r(items: list[dict], output: Path) -> None:
 
 
 R4R_DIRNAME = "r4r"
-R4R_ENC_FILE = "R4R_{split}_enc.json"
 
 
 class R4R(Dataset):
@@ -195,19 +200,13 @@ class R4R(Dataset):
     summary_columns = R2R_COLUMNS
 
     def available_splits(self, data_dir: Path) -> list[str]:
-        folder = Path(data_dir) / R4R_DIRNAME
-        names = set()
-        for path in folder.glob("R4R_*.json") if folder.is_dir() else ():
-            stem = path.name[len("R4R_"):-len(".json")]
-            names.add(stem[:-len("_enc")] if stem.endswith("_enc") else stem)
-        return sorted(names)
+        return annotation_splits(Path(data_dir) / R4R_DIRNAME, "R4R")
 
     def annotation_file(self, data_dir: Path, split: str) -> Path:
         folder = Path(data_dir) / R4R_DIRNAME
-        for pattern in (R4R_ENC_FILE, R4R_FILE):
-            path = folder / pattern.format(split=split)
-            if path.is_file():
-                return path
+        path = find_annotation_file(folder, "R4R", split)
+        if path is not None:
+            return path
         known = self.available_splits(data_dir)
         raise ValueError(f"unknown R4R split {split!r}: no {folder / R4R_FILE.format(split=split)}"
                          + (f" (available: {', '.join(known)})" if known else

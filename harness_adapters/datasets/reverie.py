@@ -182,13 +182,20 @@ def reverie_dir(data_dir: str | Path) -> Path:
     return Path(data_dir) / REVERIE_DIRNAME
 
 
+def available_splits(data_dir: str | Path) -> list[str]:
+    """Splits with a ``REVERIE_{split}.json`` under ``{data_dir}/reverie``."""
+    folder = reverie_dir(data_dir)
+    return sorted(p.name[len("REVERIE_"):-len(".json")] for p in folder.glob("REVERIE_*.json")) \
+        if folder.is_dir() else []
+
+
 def split_file(data_dir: str | Path, split: str) -> Path:
     """``{data_dir}/reverie/REVERIE_{split}.json``; an unknown split names the available ones."""
     folder = reverie_dir(data_dir)
     path = folder / REVERIE_FILE.format(split=split)
     if path.is_file():
         return path
-    known = sorted(p.name[len("REVERIE_"):-len(".json")] for p in folder.glob("REVERIE_*.json"))
+    known = available_splits(data_dir)
     raise ValueError(f"unknown REVERIE split {split!r}: no {path}"
                      + (f" (available: {', '.join(known)})" if known else f" and no REVERIE files in {folder}"))
 
@@ -352,9 +359,7 @@ class Reverie(Dataset):
         self._boxes: dict[tuple[str, int, int], ObjectBoxes] = {}
 
     def available_splits(self, data_dir: Path) -> list[str]:
-        folder = reverie_dir(data_dir)
-        return sorted(p.name[len("REVERIE_"):-len(".json")] for p in folder.glob("REVERIE_*.json")) \
-            if folder.is_dir() else []
+        return available_splits(data_dir)
 
     def annotation_file(self, data_dir: Path, split: str) -> Path:
         return split_file(data_dir, split)
