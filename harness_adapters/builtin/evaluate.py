@@ -409,11 +409,8 @@ def read_results(path: Path, known_ids: set[str] | None = None) -> dict[str, dic
     return read_results_file(path, known_ids).done
 
 
-def _summary_table(metrics: dict[str, Any], dataset: Any = None) -> str:
+def _summary_table(metrics: dict[str, Any], dataset: Any) -> str:
     """The lines ``tagavlm eval`` prints: a header, then the dataset's table (:meth:`Dataset.summary_lines`)."""
-    from ..datasets import get_dataset
-
-    dataset = dataset or get_dataset(metrics.get("dataset"))
     shown = "" if dataset.name == "r2r" else f"dataset {dataset.name} | "
     header = f"{shown}agent {metrics['agent']} | split {metrics['split']} | episodes {metrics['episodes']}"
     if not any(key in metrics for _, key in dataset.summary_columns):
