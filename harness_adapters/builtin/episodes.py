@@ -59,8 +59,17 @@ def annotation_splits(folder: Path, prefix: str) -> list[str]:
     return sorted(names)
 
 
+def check_split_name(split: object) -> str:
+    """``split``, refused (ValueError) unless it is an id of letters, digits, '_' and '-': it becomes a file name."""
+    if not isinstance(split, str) or not is_safe_id(split):
+        raise ValueError(f"split {split!r}: a split name is letters, digits, '_' and '-' (it names a file)")
+    return split
+
+
 def find_annotation_file(folder: Path, prefix: str, split: str) -> Path | None:
-    """``folder/{prefix}_{split}_enc.json`` (DUET's, preferred) or ``{prefix}_{split}.json``; None when neither is."""
+    """``folder/{prefix}_{split}_enc.json`` (DUET's, preferred) or ``{prefix}_{split}.json``; None when neither is.
+    A split that is not a safe id is refused (:func:`check_split_name`)."""
+    check_split_name(split)
     for name in (f"{prefix}_{split}_enc.json", f"{prefix}_{split}.json"):
         if (folder / name).is_file():
             return folder / name

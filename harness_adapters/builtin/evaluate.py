@@ -113,6 +113,12 @@ class EvalConfig:
             raise ConfigError("agent: must be a non-empty agent name")
         if not self.split:
             raise ConfigError("split: must be a non-empty split name")
+        from .episodes import check_split_name
+
+        try:
+            check_split_name(self.split)  # checked again where it becomes a file name; here before any data is read
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
         from ..datasets import get_dataset
 
         get_dataset(self.dataset)  # an unknown name is refused before anything else

@@ -33,7 +33,13 @@ from tagavlm_plugin.constants import NUM_VIEWS
 from tagavlm_plugin.errors import read_json_file
 
 from ..builtin.connectivity import Connectivity, is_safe_id
-from ..builtin.episodes import MAX_PROBLEMS_SHOWN, AnnotationError, check_episodes, item_problems
+from ..builtin.episodes import (
+    MAX_PROBLEMS_SHOWN,
+    AnnotationError,
+    check_episodes,
+    check_split_name,
+    item_problems,
+)
 from ..builtin.metrics import PERCENT, SPL_LENGTH_FLOOR_M, Distances, means
 from ..builtin.submission import SubmissionError, validate_submission
 from .base import Dataset, register_dataset
@@ -192,7 +198,7 @@ def available_splits(data_dir: str | Path) -> list[str]:
 def split_file(data_dir: str | Path, split: str) -> Path:
     """``{data_dir}/reverie/REVERIE_{split}.json``; an unknown split names the available ones."""
     folder = reverie_dir(data_dir)
-    path = folder / REVERIE_FILE.format(split=split)
+    path = folder / REVERIE_FILE.format(split=check_split_name(split))
     if path.is_file():
         return path
     known = available_splits(data_dir)

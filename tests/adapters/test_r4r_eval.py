@@ -107,3 +107,17 @@ def test_a_folder_written_before_the_dataset_field_resumes_as_r2r(r4r_root, tmp_
     before = (out / "results.jsonl").read_bytes()
     assert main(args) == 0
     assert (out / "results.jsonl").read_bytes() == before
+
+
+@pytest.mark.parametrize("dataset", ["r2r", "r4r", "reverie"])
+@pytest.mark.parametrize("split", ["../r2r/R2R_val_seen", "val seen", "a/b"])
+def test_a_split_that_is_not_a_safe_id_is_refused_before_it_becomes_a_path(dataset, split, tmp_path, capsys):
+    root = tmp_path / "data"
+    for sub in (get_dataset(dataset).data_subdir, "connectivity"):
+        (root / sub).mkdir(parents=True)
+    assert main(["eval", "--dataset", dataset, "--agent", "shortest", "--split", split, "--data-dir", str(root),
+                 "--output", str(tmp_path / "out"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"tagavlm eval: error: split {split!r}: a split name is letters, digits, '_' and '-' "
+                   "(it names a file)"]
+    assert not (tmp_path / "out").exists()
